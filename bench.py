@@ -1,0 +1,134 @@
+"""Speed and memory of the XS-VLA policy (issue 3, "Performance"): parameters, one action chunk, one train step.
+
+chunk_latency_s: one chunk at batch 1 -- prefix encoded once plus all `num_steps` Euler steps of the expert -- in
+fp32 and under bf16 autocast (the action head stays fp32). train_step_s: forward + backward + AdamW step at
+`--batch 8`, both precisions. matmul_tflops and load_avg_1min say how busy the machine was while timing. Random weights (`pretrained=False`), so `--preset paper` needs no download.
+The last line printed is one JSON object.
+
+Run: python bench.py --preset tiny      python bench.py --preset paper --repeats 3
+"""
+import argparse
+import json
+import os
+import resource
+import statistics
+import time
+from contextlib import nullcontext
+from dataclasses import dataclass, fields
+
+import torch
+
+import model as M
+
+
+@dataclass
+class BenchConfig:
+    preset: str = "tiny"      # XSVLAConfig preset: tiny | paper
+    device: str = "auto"      # auto -> cuda if available, else cpu
+    threads: int = 0          # torch CPU threads (0: torch's default)
+    batch: int = 8            # train-step batch size
+    repeats: int = 5          # timed repeats after one warm-up; the median is reported
+    train: bool = True        # also time the train step
+    seed: int = 0             # weights, inputs
+
+
+def parse_args() -> BenchConfig:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f in fields(BenchConfig):
+        kind = (lambda s: s.lower() in ("1", "true", "yes")) if f.type in (bool, "bool") else type(f.default)
+        parser.add_argument(f"--{f.name}", type=kind, default=f.default)
+    return BenchConfig(**vars(parser.parse_args()))
+
+
+def make_batch(policy, B: int, device):
+    cfg = policy.cfg
+    if policy.processor is not None:
+        tokens, mask = policy.tokenize(["pick up the red cube left of the plate and place it in the bowl"] * B)
+    else:  # paper geometry with random weights has no tokenizer: random ids of a typical instruction length
+        tokens, mask = torch.randint(10, 1000, (B, 16)), torch.ones(B, 16, dtype=torch.bool)
+    batch = dict(images=torch.rand(B, cfg.num_cameras, 3, cfg.image_size, cfg.image_size), lang_tokens=tokens,
+                 lang_mask=mask, state=torch.randn(B, cfg.state_dim),
+                 actions=torch.randn(B, cfg.chunk_size, cfg.action_dim),
+                 action_is_pad=torch.zeros(B, cfg.chunk_size, dtype=torch.bool))
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def timed(fn, repeats: int, device) -> float:
+    fn()  # warm-up
+    times = []
+    for _ in range(repeats):
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def matmul_tflops(device) -> dict:
+    """Calibration measured in the same process: a 2048x2048 matmul's TFLOP/s per precision (a shared or
+    throttled machine shows here first; this CPU's quiet figures are about 0.23 fp32 and 1.7 bf16)."""
+    out = {}
+    for name, dtype in (("fp32", torch.float32), ("bf16", torch.bfloat16)):
+        a, b = (torch.randn(2048, 2048, device=device, dtype=dtype) for _ in range(2))
+        out[name] = round(2 * 2048 ** 3 / timed(lambda: a @ b, 5, device) / 1e12, 3)
+    return out
+
+
+def autocast(precision: str, device):
+    return torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
+
+
+def main():
+    bc = parse_args()
+    if bc.threads > 0:
+        torch.set_num_threads(bc.threads)
+    device = torch.device("cuda" if bc.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if bc.device == "auto" else bc.device))
+    torch.manual_seed(bc.seed)
+    t0 = time.perf_counter()
+    policy = M.XSVLA(M.XSVLAConfig.preset(bc.preset, pretrained=False)).to(device)
+    build_s = time.perf_counter() - t0
+    n_total = sum(p.numel() for p in policy.parameters())
+    n_train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
+    print(f"{bc.preset}: {n_total / 1e6:.1f}M parameters ({n_train / 1e6:.1f}M trainable), built in {build_s:.1f} s")
+    one = make_batch(policy, 1, device)
+    noise = torch.randn(1, policy.cfg.chunk_size, policy.cfg.action_dim, device=device)
+    policy.eval()
+    latency = {}
+    for precision in ("fp32", "bf16"):
+        def chunk():
+            with autocast(precision, device):
+                return policy.sample_actions(one, noise=noise)
+        latency[precision] = round(timed(chunk, bc.repeats, device), 4)
+        print(f"chunk latency {precision}: {latency[precision]:.4f} s ({policy.cfg.num_steps} Euler steps)")
+    train = {}
+    if bc.train:
+        policy.train()
+        batch = make_batch(policy, bc.batch, device)
+        opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-5)
+        for precision in ("fp32", "bf16"):
+            def step():
+                with autocast(precision, device):
+                    loss, _ = policy(batch, kl_weight=1e-3)
+                loss.backward()
+                opt.step()
+                opt.zero_grad(set_to_none=True)
+            train[precision] = round(timed(step, max(1, bc.repeats // 2), device), 4)
+            print(f"train step {precision} (batch {bc.batch}): {train[precision]:.4f} s")
+    calibration = matmul_tflops(device)
+    print(f"matmul TFLOP/s: {calibration}")
+    peak = (torch.cuda.max_memory_allocated(device) / 2 ** 20 if device.type == "cuda"
+            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    print(json.dumps({"preset": bc.preset, "params_total": n_total, "params_trainable": n_train,
+                      "chunk_latency_s": latency, "train_step_s": train, "batch": bc.batch,
+                      "peak_memory_mb": round(peak, 1), "device": name, "threads": torch.get_num_threads(),
+                      "num_steps": policy.cfg.num_steps, "chunk_size": policy.cfg.chunk_size,
+                      "matmul_tflops": calibration, "load_avg_1min": round(os.getloadavg()[0], 2)}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,798 @@
+"""LeRobot datasets for XS-VLA: record, read, normalise, chunk, and the CSD data helpers.
+
+Implements the data side of the paper: the demonstrations both stages train on (Method
+§Stage 2, App. A.2: action chunks A_t = a_{t:t+k} with padded actions past an episode's end
+masked), and stage 1's data pipeline (Method §Stage 1, App. A.1): the label store keyed by
+(episode_index, frame_index), the episode split (paper: 0-79 / 80-99), capped square-root
+inverse-frequency sampling weights w_s = min(sqrt(n_max / n_s), 10), horizontal flip and
+photometric jitter with no geometric augmentation.
+
+Format: LeRobot v3.0 written with pyarrow alone (lerobot does not install beside this
+stack): meta/info.json, meta/tasks.parquet (indexed by the task string, as pandas writes
+it), meta/episodes/chunk-000/file-000.parquet, meta/stats.json and
+data/chunk-000/file-000.parquet with camera frames as PNG bytes in {bytes, path} structs, as
+HuggingFaceVLA/libero stores them. The reader also opens v3.0 datasets whose cameras are
+MP4 videos (decoded with PyAV at from_timestamp + timestamp, as lerobot does), v2.1 datasets
+(one parquet per episode, meta/episodes.jsonl, meta/tasks.jsonl) and hub ids.
+
+Choices where the paper is silent: actions past an episode's end repeat the last action and
+are flagged in action_is_pad (SmolVLA/lerobot); normalisation is mean/std with std clamped at
+1e-3 (lerobot's MEAN_STD, which adds 1e-8); photometric jitter ranges are lerobot's
+ImageTransforms defaults; the held-out episodes are the last 20 % (recorded episodes cycle
+through the tasks, so every task is in both parts).
+
+    python data.py record --suite all --episodes_per_task 10 --out demos/tabletop --workers 2
+    python data.py inspect demos/tabletop          # also a hub id, e.g. HuggingFaceVLA/libero
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import io
+import json
+import multiprocessing as mp
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import torch
+from PIL import Image, ImageEnhance
+from tqdm import tqdm
+
+DEFAULT_DATASET = "demos/tabletop"  # relative to the current dir; the embedded dataset (gitignored)
+LIBERO_IMAGE_KEYS = ("observation.images.image", "observation.images.image2")  # agentview, wrist
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+TARGET_CENTER_KEY = "annotation.target_center"  # (x, y) in [0, 1000] of the current sub-task's target
+TARGET_VISIBLE_KEY = "annotation.target_visible"
+FPS = 20
+DEFAULT_EPISODES_PER_TASK = 10
+INDEX_KEYS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+EPISODES_PATH = "meta/episodes/chunk-000/file-000.parquet"
+STATE_NAMES = ["eef_x", "eef_y", "eef_z", "axis_angle_x", "axis_angle_y", "axis_angle_z", "finger_l", "finger_r"]
+ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+
+
+class DatasetError(ValueError):
+    """A dataset that cannot be used as asked; the message names the file and the feature."""
+
+
+def tabletop_features(image_size: int) -> dict:
+    """info.json features of a recorded tabletop dataset (index columns included)."""
+    img = {"dtype": "image", "shape": [image_size, image_size, 3], "names": ["height", "width", "channel"]}
+    feats = {
+        LIBERO_IMAGE_KEYS[0]: dict(img), LIBERO_IMAGE_KEYS[1]: dict(img),
+        STATE_KEY: {"dtype": "float32", "shape": [8], "names": STATE_NAMES},
+        ACTION_KEY: {"dtype": "float32", "shape": [7], "names": ACTION_NAMES},
+        TARGET_CENTER_KEY: {"dtype": "float32", "shape": [2], "names": ["x", "y"]},
+        TARGET_VISIBLE_KEY: {"dtype": "bool", "shape": [1], "names": None},
+    }
+    for k in INDEX_KEYS:
+        feats[k] = {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
+    return feats
+
+
+def encode_png(img: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(img)).save(buf, format="PNG", compress_level=6)
+    return buf.getvalue()
+
+
+# ----------------------------------------------------------------------------- writer
+class DatasetWriter:
+    """Streams episodes into one LeRobot v3.0 dataset (one row group per episode).
+
+    add_episode(frames, task, **episode_columns): frames maps every non-index feature to an
+    array with T rows (images: uint8 (T, H, W, 3) or a list of T PNG byte strings)."""
+
+    def __init__(self, root: str | Path, features: dict, fps: int = FPS, robot_type: str = "tabletop"):
+        self.root, self.features, self.fps, self.robot_type = Path(root), features, fps, robot_type
+        self.user_keys = [k for k in features if k not in INDEX_KEYS]
+        self.image_keys = [k for k in self.user_keys if features[k]["dtype"] == "image"]
+        self.tasks: dict[str, int] = {}
+        self.episodes: list[dict] = []
+        self.num_frames = 0
+        self.acc: dict[str, list] = {}  # key -> [count, sum, sumsq, min, max] (float64)
+        self.schema = pa.schema([(k, self._arrow_type(k)) for k in self.user_keys + list(INDEX_KEYS)])
+        (self.root / "data/chunk-000").mkdir(parents=True, exist_ok=True)
+        no_compress = {k: "NONE" for k in self.image_keys}  # PNG bytes do not compress further
+        comp = {k: no_compress.get(k, "SNAPPY") for k in self.schema.names}
+        self.writer = pq.ParquetWriter(self.root / DATA_PATH.format(chunk_index=0, file_index=0),
+                                       self.schema, compression=comp)
+
+    def _arrow_type(self, key: str) -> pa.DataType:
+        f = self.features[key]
+        if f["dtype"] == "image":
+            return pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+        base = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}[f["dtype"]]
+        return base if list(f["shape"]) == [1] else pa.list_(base, int(np.prod(f["shape"])))
+
+    def _column(self, key: str, value, n: int) -> pa.Array:
+        f = self.features[key]
+        if f["dtype"] == "image":
+            pngs = value if isinstance(value, list) else [encode_png(im) for im in value]
+            return pa.StructArray.from_arrays([pa.array(pngs, pa.binary()), pa.nulls(n, pa.string())],
+                                              names=["bytes", "path"])
+        arr = np.asarray(value).reshape(n, -1).astype(np.dtype(f["dtype"]))
+        if arr.shape[1] != int(np.prod(f["shape"])):
+            raise DatasetError(f"feature '{key}': episode rows have {arr.shape[1]} values, expected shape {f['shape']}")
+        self._accumulate(key, arr)
+        typ = self._arrow_type(key)
+        if pa.types.is_fixed_size_list(typ):
+            return pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1)), typ.list_size)
+        return pa.array(arr[:, 0], typ)
+
+    def _accumulate(self, key: str, arr: np.ndarray):
+        a = arr.astype(np.float64)
+        s = [len(a), a.sum(0), (a * a).sum(0), a.min(0), a.max(0)]
+        if key not in self.acc:
+            self.acc[key] = s
+        else:
+            c = self.acc[key]
+            self.acc[key] = [c[0] + s[0], c[1] + s[1], c[2] + s[2], np.minimum(c[3], s[3]), np.maximum(c[4], s[4])]
+
+    def add_episode(self, frames: dict, task: str, **episode_columns) -> int:
+        missing = [k for k in self.user_keys if k not in frames]
+        if missing:
+            raise DatasetError(f"episode is missing features {missing} (expected {self.user_keys})")
+        n = len(frames[ACTION_KEY]) if ACTION_KEY in frames else len(frames[self.user_keys[0]])
+        ep = len(self.episodes)
+        task_index = self.tasks.setdefault(task, len(self.tasks))
+        idx = {"timestamp": np.arange(n) / self.fps, "frame_index": np.arange(n),
+               "episode_index": np.full(n, ep), "index": self.num_frames + np.arange(n),
+               "task_index": np.full(n, task_index)}
+        cols = [self._column(k, frames[k], n) for k in self.user_keys]
+        cols += [self._column(k, idx[k], n) for k in INDEX_KEYS]
+        self.writer.write_table(pa.Table.from_arrays(cols, schema=self.schema))
+        self.episodes.append({"episode_index": ep, "tasks": [task], "length": n,
+                              "data/chunk_index": 0, "data/file_index": 0,
+                              "dataset_from_index": self.num_frames, "dataset_to_index": self.num_frames + n,
+                              "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0, **episode_columns})
+        self.num_frames += n
+        return ep
+
+    def close(self) -> Path:
+        self.writer.close()
+        meta = self.root / "meta"
+        (meta / "episodes/chunk-000").mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.Table.from_pylist(self.episodes), self.root / EPISODES_PATH)
+        _write_tasks_parquet(meta / "tasks.parquet", list(self.tasks))
+        stats = {}
+        for k, (n, s, ss, lo, hi) in self.acc.items():
+            mean = s / n
+            std = np.sqrt(np.maximum(ss / n - mean * mean, 0.0))
+            stats[k] = {"mean": mean.tolist(), "std": std.tolist(), "min": lo.tolist(), "max": hi.tolist(), "count": [int(n)]}
+        (meta / "stats.json").write_text(json.dumps(stats, indent=2))
+        info = {"codebase_version": "v3.0", "robot_type": self.robot_type,
+                "total_episodes": len(self.episodes), "total_frames": self.num_frames,
+                "total_tasks": len(self.tasks), "chunks_size": 1000, "data_files_size_in_mb": 100,
+                "video_files_size_in_mb": 200, "fps": self.fps, "splits": {"train": f"0:{len(self.episodes)}"},
+                "data_path": DATA_PATH, "video_path": None, "features": self.features}
+        (meta / "info.json").write_text(json.dumps(info, indent=4))
+        return self.root
+
+
+def _write_tasks_parquet(path: Path, tasks: list[str]):
+    """meta/tasks.parquet as pandas writes a DataFrame indexed by the task string."""
+    col = lambda name, pt, nt: {"name": name, "field_name": name, "pandas_type": pt, "numpy_type": nt, "metadata": None}
+    pandas_meta = {"index_columns": ["task"], "column_indexes": [{**col(None, "unicode", "object"),
+                                                                  "metadata": {"encoding": "UTF-8"}}],
+                   "columns": [col("task_index", "int64", "int64"), col("task", "unicode", "object")],
+                   "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.2.3"}
+    table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())})
+    pq.write_table(table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()}), path)
+
+
+# ----------------------------------------------------------------------------- reader
+def resolve_dataset(root_or_repo_id: str | Path) -> Path:
+    """A local folder, or a hub dataset id downloaded with huggingface_hub (cached)."""
+    path = Path(root_or_repo_id).expanduser()
+    if path.exists():
+        return path
+    repo = str(root_or_repo_id)
+    if repo.count("/") != 1 or repo.startswith((".", "/")):
+        raise DatasetError(f"dataset '{repo}' is not a local folder nor a hub id of the form 'org/name'")
+    try:
+        from huggingface_hub import snapshot_download
+        return Path(snapshot_download(repo_id=repo, repo_type="dataset"))
+    except Exception as e:  # offline, unknown repo, auth: one message, not the hub's traceback
+        raise DatasetError(f"dataset '{repo}' is not a local folder and could not be fetched from the "
+                           f"Hugging Face hub ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
+
+
+def _read_parquet(path: Path) -> pa.Table:
+    if not path.exists():
+        raise DatasetError(f"missing file {path}")
+    try:
+        return pq.read_table(path)
+    except Exception as e:  # truncated / corrupt parquet
+        raise DatasetError(f"cannot read {path}: not a valid parquet file ({str(e).splitlines()[0][:160]})") from None
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    try:
+        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    except (OSError, json.JSONDecodeError) as e:
+        raise DatasetError(f"cannot read {path}: {e}") from None
+
+
+def _to_numpy(col: pa.ChunkedArray | pa.Array) -> np.ndarray:
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    if pa.types.is_fixed_size_list(arr.type) or pa.types.is_list(arr.type) or pa.types.is_large_list(arr.type):
+        flat = pc.list_flatten(arr).to_numpy(zero_copy_only=False)
+        return flat.reshape(len(arr), -1)
+    return arr.to_numpy(zero_copy_only=False)
+
+
+class _Chunks:
+    """Row access into an image column kept as arrow chunks (one binary array may not pass 2 GiB)."""
+
+    def __init__(self, col: pa.ChunkedArray):
+        self.chunks = [(c.field("bytes"), c.field("path")) for c in col.chunks]
+        self.starts = np.cumsum([0] + [len(c) for c in col.chunks])
+
+    def get(self, i: int) -> tuple[bytes | None, str | None]:
+        c = int(np.searchsorted(self.starts, i, side="right")) - 1
+        data, path = self.chunks[c]
+        j = i - int(self.starts[c])
+        return data[j].as_py(), path[j].as_py()
+
+
+class LeRobotDataset:
+    """Frames of a LeRobot v3.0 (or v2.1) dataset: columns in memory, images decoded per item."""
+
+    def __init__(self, root_or_repo_id: str | Path, required_features: list[str] | None = None):
+        self.root = resolve_dataset(root_or_repo_id)
+        info_path = self.root / "meta/info.json"
+        try:
+            self.info = json.loads(info_path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise DatasetError(f"{info_path}: not a LeRobot dataset ({type(e).__name__}: {e})") from None
+        self.version = str(self.info.get("codebase_version", "?"))
+        self.fps = int(self.info.get("fps", FPS))
+        self.features = self.info.get("features", {})
+        for k in required_features or []:
+            if k not in self.features:
+                raise DatasetError(f"{info_path}: dataset has no feature '{k}' "
+                                   f"(it has: {', '.join(sorted(self.features))})")
+        self.image_keys = [k for k, f in self.features.items() if f.get("dtype") in ("image", "video")]
+        self.video_keys = [k for k, f in self.features.items() if f.get("dtype") == "video"]
+        if self.version.startswith("v3"):
+            table = self._load_v3()
+        elif self.version.startswith("v2"):
+            table = self._load_v2()
+        else:
+            raise DatasetError(f"{info_path}: codebase_version '{self.version}' (expected v3.0 or v2.1)")
+        self._finish(table)
+        stats_path = self.root / "meta/stats.json"
+        self.stats = json.loads(stats_path.read_text()) if stats_path.exists() else None
+
+    # -- loading
+    def _load_v3(self) -> pa.Table:
+        tasks = _read_parquet(self.root / "meta/tasks.parquet")
+        name = "task" if "task" in tasks.column_names else "__index_level_0__"
+        if name not in tasks.column_names:
+            raise DatasetError(f"{self.root / 'meta/tasks.parquet'}: no task string column")
+        order = np.argsort(_to_numpy(tasks["task_index"]))
+        self.tasks = [tasks[name][int(i)].as_py() for i in order]
+        ep_files = sorted((self.root / "meta/episodes").glob("chunk-*/file-*.parquet"))
+        if not ep_files:
+            raise DatasetError(f"{self.root / 'meta/episodes'}: no episode metadata files")
+        self.episodes = sorted((r for f in ep_files for r in _read_parquet(f).to_pylist()), key=lambda r: r["episode_index"])
+        files = sorted((self.root / "data").glob("chunk-*/file-*.parquet"))
+        if not files:
+            raise DatasetError(f"{self.root / 'data'}: no data parquet files")
+        return self._concat(files)
+
+    def _load_v2(self) -> pa.Table:
+        self.tasks = [t["task"] for t in sorted(_read_jsonl(self.root / "meta/tasks.jsonl"), key=lambda t: t["task_index"])]
+        self.episodes = sorted(_read_jsonl(self.root / "meta/episodes.jsonl"), key=lambda e: e["episode_index"])
+        size, tmpl = int(self.info.get("chunks_size", 1000)), self.info["data_path"]
+        for e in self.episodes:
+            for k in self.video_keys:  # one video per episode, starting at 0
+                e[f"videos/{k}/from_timestamp"] = 0.0
+        files = [self.root / tmpl.format(episode_chunk=e["episode_index"] // size, episode_index=e["episode_index"])
+                 for e in self.episodes]
+        return self._concat(files)
+
+    def _concat(self, files: list[Path]) -> pa.Table:
+        tables = []
+        for f in files:
+            t = _read_parquet(f)
+            for k, feat in self.features.items():
+                if feat.get("dtype") != "video" and k not in t.column_names:
+                    raise DatasetError(f"{f}: column for feature '{k}' is missing (info.json declares it)")
+            tables.append(t.select([k for k in self.features if k in t.column_names]))
+        try:
+            return pa.concat_tables(tables, promote_options="permissive")
+        except pa.ArrowInvalid as e:
+            raise DatasetError(f"{self.root / 'data'}: data files disagree on their schema ({e})") from None
+
+    def _finish(self, table: pa.Table):
+        if "index" in table.column_names:
+            idx = _to_numpy(table["index"])
+            if np.any(np.diff(idx) < 0):
+                table = table.take(pa.array(np.argsort(idx, kind="stable")))
+        self.num_frames = table.num_rows
+        self._cols = {k: self._numpy_column(table, k) for k in table.column_names  # numeric columns, all in memory
+                      if k not in self.image_keys and self.features.get(k, {}).get("dtype") != "string"}
+        self._images = {k: _Chunks(table[k]) for k in self.image_keys if k not in self.video_keys}
+        ep_col = self.column("episode_index")
+        starts = np.concatenate([[0], np.flatnonzero(np.diff(ep_col)) + 1, [len(ep_col)]])
+        found = {int(ep_col[a]): (int(a), int(b)) for a, b in zip(starts[:-1], starts[1:]) if b > a}
+        for e in self.episodes:
+            i = int(e["episode_index"])
+            a, b = found.get(i, (0, 0))
+            if b - a != int(e["length"]):
+                raise DatasetError(f"{self.root / 'data'}: episode {i} has {b - a} frames in the data files "
+                                   f"but its metadata says {e['length']}")
+            e["from_index"], e["to_index"] = found[i]
+        self.num_episodes = len(self.episodes)
+        self._ep_pos = {int(e["episode_index"]): j for j, e in enumerate(self.episodes)}
+        self._task_index = self.column("task_index")
+        self._validate_shapes()
+
+    def _validate_shapes(self):
+        for k, f in self.features.items():
+            shape = tuple(int(s) for s in f.get("shape", ()))
+            for path in sorted({self._video_path(k, e) for e in self.episodes} if k in self.video_keys else []):
+                if not path.exists():
+                    raise DatasetError(f"missing video file {path} (feature '{k}')")
+            if k in self.image_keys:
+                if self.num_frames == 0:
+                    continue
+                got = self.image(k, 0).shape
+                if shape and got != shape and (got[2],) + got[:2] != shape:
+                    raise DatasetError(f"{self._where(k)}: feature '{k}' frames are {got}, info.json says {shape}")
+            elif k in self._cols:
+                col = self.column(k)
+                got = col.shape[1:] if col.ndim > 1 else (1,)
+                if int(np.prod(got)) != int(np.prod(shape or (1,))):
+                    raise DatasetError(f"{self._where(k)}: feature '{k}' has shape {got}, info.json says {list(shape)}")
+
+    def _where(self, key: str) -> str:
+        if key in self.video_keys:
+            return str(self._video_path(key, self.episodes[0]))
+        return str(self.root / "data")
+
+    # -- access
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def _numpy_column(self, table: pa.Table, key: str) -> np.ndarray:
+        arr = _to_numpy(table[key])
+        shape = self.features.get(key, {}).get("shape")
+        if arr.ndim > 1 and shape and int(np.prod(shape)) == arr.shape[1]:
+            arr = arr.reshape((len(arr), *shape))
+        return arr
+
+    def column(self, key: str) -> np.ndarray:
+        """A whole non-image column as numpy: (N,) for scalar features, (N, *shape) otherwise."""
+        if key not in self._cols:
+            raise DatasetError(f"{self.root}: no numeric column '{key}' (have: {', '.join(sorted(self._cols))})")
+        return self._cols[key]
+
+    def image(self, key: str, i: int) -> np.ndarray:
+        """Decode one frame's camera image: uint8 (H, W, 3)."""
+        if key in self.video_keys:
+            ep = self.episodes[self._episode_of(i)]
+            ts = float(ep.get(f"videos/{key}/from_timestamp", 0.0)) + float(self.column("timestamp")[i])
+            return decode_video_frame(self._video_path(key, ep), ts, self.fps)
+        data, path = self._images[key].get(i)
+        if data is None:
+            if path is None:
+                raise DatasetError(f"{self.root / 'data'}: frame {i} of '{key}' has neither bytes nor a path")
+            data = (self.root / path).read_bytes()
+        try:
+            return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+        except Exception as e:
+            raise DatasetError(f"{self.root / 'data'}: frame {i} of '{key}' is not a decodable image ({e})") from None
+
+    def _episode_of(self, i: int) -> int:
+        return self._ep_pos[int(self.column("episode_index")[i])]
+
+    def _video_path(self, key: str, ep: dict) -> Path:
+        tmpl = self.info.get("video_path") or VIDEO_PATH
+        if self.version.startswith("v2"):
+            chunk = int(ep["episode_index"]) // int(self.info.get("chunks_size", 1000))
+            return self.root / tmpl.format(episode_chunk=chunk, video_key=key, episode_index=int(ep["episode_index"]))
+        return self.root / tmpl.format(video_key=key, chunk_index=int(ep.get(f"videos/{key}/chunk_index", 0)),
+                                       file_index=int(ep.get(f"videos/{key}/file_index", 0)))
+
+    def __getitem__(self, i: int) -> dict:
+        if not 0 <= i < self.num_frames:
+            raise IndexError(f"frame {i} out of range [0, {self.num_frames})")
+        item = {k: self.image(k, i) for k in self.image_keys}
+        for k in self.features:
+            if k in self._cols:
+                item[k] = self.column(k)[i]
+        item["task"] = self.tasks[int(self._task_index[i])]
+        return item
+
+
+def decode_video_frame(path: Path, ts: float, fps: int) -> np.ndarray:
+    """The frame of an MP4 shown at time ts (seconds): uint8 (H, W, 3), decoded with PyAV."""
+    import av
+    if not path.exists():
+        raise DatasetError(f"missing video file {path}")
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            container.seek(max(int(ts / stream.time_base) - 1, 0), stream=stream, backward=True)
+            last = None
+            for frame in container.decode(stream):
+                if frame.time is not None and frame.time >= ts - 0.5 / fps:
+                    return frame.to_ndarray(format="rgb24")
+                last = frame
+    except av.error.FFmpegError as e:
+        raise DatasetError(f"cannot decode {path} at {ts:.3f}s: {e}") from None
+    if last is None:
+        raise DatasetError(f"{path}: no video frame at {ts:.3f}s")
+    return last.to_ndarray(format="rgb24")
+
+
+# ----------------------------------------------------------------------------- stats, normalisation
+def compute_stats(ds: LeRobotDataset, keys) -> dict:
+    """{key: {"mean", "std", "min", "max", "count"}} as lists; cameras per channel, pixels in [0, 1],
+    shape (3, 1, 1) as lerobot stores them, over <= 500 evenly spaced frames."""
+    stats = {}
+    for k in keys:
+        if k in ds.image_keys:
+            pick = np.linspace(0, len(ds) - 1, min(len(ds), 500)).astype(int)
+            acc = np.zeros((4, 3))  # sum, sum of squares, min, max
+            acc[2], n = np.inf, 0
+            for i in pick:
+                px = ds.image(k, int(i)).reshape(-1, 3).astype(np.float64) / 255.0
+                acc[0] += px.sum(0)
+                acc[1] += (px * px).sum(0)
+                acc[2], acc[3], n = np.minimum(acc[2], px.min(0)), np.maximum(acc[3], px.max(0)), n + len(px)
+            mean, std = acc[0] / n, np.sqrt(np.maximum(acc[1] / n - (acc[0] / n) ** 2, 0))
+            lo, hi, shape = acc[2], acc[3], (3, 1, 1)
+        else:
+            x = ds.column(k).astype(np.float64).reshape(len(ds), -1)
+            mean, std, lo, hi, n, shape = x.mean(0), x.std(0), x.min(0), x.max(0), len(x), x.shape[1:]
+        stats[k] = {"mean": mean.reshape(shape).tolist(), "std": std.reshape(shape).tolist(),
+                    "min": lo.reshape(shape).tolist(), "max": hi.reshape(shape).tolist(), "count": [int(n)]}
+    return stats
+
+
+class Normalizer:
+    """x_norm = (x - mean) / max(std, 1e-3) per feature key; numpy or torch in, same type out."""
+
+    def __init__(self, stats: dict, min_std: float = 1e-3):
+        self.stats = stats
+        self._ms = {k: (np.asarray(v["mean"], np.float32), np.maximum(np.asarray(v["std"], np.float32), min_std))
+                    for k, v in stats.items() if isinstance(v, dict) and "mean" in v and "std" in v}
+
+    def _get(self, key, x):
+        if key not in self._ms:
+            raise KeyError(f"no normalisation stats for '{key}' (have: {', '.join(sorted(self._ms))})")
+        mean, std = self._ms[key]
+        if torch.is_tensor(x):
+            as_t = lambda v: torch.as_tensor(v, dtype=x.dtype, device=x.device)
+            return as_t(mean), as_t(std)
+        return mean, std
+
+    def normalize(self, key: str, x):
+        mean, std = self._get(key, x)
+        return (x - mean) / std
+
+    def unnormalize(self, key: str, x):
+        mean, std = self._get(key, x)
+        return x * std + mean
+
+
+# ----------------------------------------------------------------------------- action chunks (stage 2)
+def split_episodes(num_episodes: int, holdout_frac: float = 0.2) -> tuple[list[int], list[int]]:
+    """Fixed split by episode: the first (1 - holdout_frac) train, the rest held out (paper: 0-79 / 80-99)."""
+    if not 0.0 <= holdout_frac < 1.0:
+        raise ValueError(f"holdout_frac must be in [0, 1), got {holdout_frac}")
+    n_train = num_episodes - int(round(num_episodes * holdout_frac))
+    if num_episodes > 1 and holdout_frac > 0:
+        n_train = min(max(n_train, 1), num_episodes - 1)
+    return list(range(n_train)), list(range(n_train, num_episodes))
+
+
+def resize_image(img: np.ndarray, size: int) -> np.ndarray:
+    if img.shape[0] == size and img.shape[1] == size:
+        return img
+    return np.asarray(Image.fromarray(img).resize((size, size), Image.Resampling.BILINEAR))
+
+
+class ChunkDataset(torch.utils.data.Dataset):
+    """Frame t -> images, normalised state, the normalised action chunk a_{t:t+k} and its pad mask.
+
+    Past the episode's end the chunk repeats the last action and action_is_pad is True there
+    (the flow loss masks those steps out, as SmolVLA does)."""
+
+    def __init__(self, ds: LeRobotDataset, chunk_size: int, image_keys=LIBERO_IMAGE_KEYS, state_key: str = STATE_KEY,
+                 action_key: str = ACTION_KEY, episodes: list[int] | None = None, stats: dict | None = None,
+                 image_size: int = 128):
+        missing = [k for k in (*image_keys, state_key, action_key) if k not in ds.features]
+        if missing:
+            raise DatasetError(f"{ds.root}: dataset has no feature {missing} (it has: {', '.join(sorted(ds.features))})")
+        self.ds, self.chunk_size, self.image_size = ds, int(chunk_size), int(image_size)
+        self.image_keys, self.state_key, self.action_key = list(image_keys), state_key, action_key
+        self.stats = stats if stats is not None else (ds.stats if ds.stats and all(
+            k in ds.stats for k in (state_key, action_key)) else compute_stats(ds, [state_key, action_key]))
+        self.normalizer = Normalizer(self.stats)
+        chosen = ds.episodes if episodes is None else [ds.episodes[e] for e in episodes]
+        self.indices = np.concatenate([np.arange(e["from_index"], e["to_index"]) for e in chosen] or [np.zeros(0, int)])
+        self._end = np.zeros(len(ds), np.int64)  # frame -> first frame past its episode
+        for e in ds.episodes:
+            self._end[e["from_index"]:e["to_index"]] = e["to_index"]
+        self._state = ds.column(state_key).astype(np.float32).reshape(len(ds), -1)
+        self._action = ds.column(action_key).astype(np.float32).reshape(len(ds), -1)
+        self.state_dim, self.action_dim = self._state.shape[1], self._action.shape[1]
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def __getitem__(self, j: int) -> dict:
+        i = int(self.indices[j])
+        steps = np.arange(i, i + self.chunk_size)
+        is_pad = steps >= self._end[i]
+        actions = self._action[np.minimum(steps, self._end[i] - 1)]  # (chunk, action_dim)
+        imgs = np.stack([resize_image(self.ds.image(k, i), self.image_size) for k in self.image_keys])  # (n_cam, S, S, 3)
+        imgs = np.ascontiguousarray(imgs.transpose(0, 3, 1, 2), dtype=np.float32) * np.float32(1 / 255)
+        return {"images": torch.from_numpy(imgs),  # (n_cam, 3, S, S) in [0, 1]
+                "state": torch.from_numpy(self.normalizer.normalize(self.state_key, self._state[i])),
+                "actions": torch.from_numpy(self.normalizer.normalize(self.action_key, actions)),
+                "action_is_pad": torch.from_numpy(is_pad),
+                "task": self.ds.tasks[int(self.ds._task_index[i])],
+                "episode_index": int(self.ds.column("episode_index")[i]),
+                "frame_index": int(self.ds.column("frame_index")[i])}
+
+
+# ----------------------------------------------------------------------------- CSD helpers (stage 1)
+def class_sampling_weights(labels: list[str]) -> np.ndarray:
+    """Per-sample weight w_s = min(sqrt(n_max / n_class(s)), 10) (App. A.1), float64 (N,)."""
+    _, inverse, counts = np.unique(np.asarray(labels, dtype=str), return_inverse=True, return_counts=True)
+    per_class = np.minimum(np.sqrt(counts.max() / counts), 10.0)
+    return per_class[inverse]
+
+
+def hflip(img):
+    """Horizontal mirror: numpy (..., H, W, C) or torch (..., C, H, W)."""
+    if torch.is_tensor(img):
+        return img.flip(-1)
+    if isinstance(img, Image.Image):
+        return img.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
+    return np.ascontiguousarray(np.asarray(img)[..., :, ::-1, :])
+
+
+JITTER = {"brightness": (0.8, 1.2), "contrast": (0.8, 1.2), "saturation": (0.5, 1.5),
+          "hue": (-0.05, 0.05), "sharpness": (0.5, 1.5)}  # lerobot ImageTransforms defaults
+
+
+def photometric_jitter(img, rng: np.random.Generator):
+    """Brightness, contrast, saturation, hue, sharpness in random amounts; never moves a pixel.
+
+    img: uint8 (H, W, 3) numpy or a PIL image; returns the same kind."""
+    pil = img if isinstance(img, Image.Image) else Image.fromarray(np.asarray(img, np.uint8))
+    f = {k: rng.uniform(*r) for k, r in JITTER.items()}
+    pil = ImageEnhance.Brightness(pil).enhance(f["brightness"])
+    pil = ImageEnhance.Contrast(pil).enhance(f["contrast"])
+    pil = ImageEnhance.Color(pil).enhance(f["saturation"])
+    h, s, v = pil.convert("HSV").split()
+    h = h.point(lambda p: (p + int(round(f["hue"] * 255))) % 256)
+    pil = Image.merge("HSV", (h, s, v)).convert("RGB")
+    pil = ImageEnhance.Sharpness(pil).enhance(f["sharpness"])
+    return pil if isinstance(img, Image.Image) else np.asarray(pil)
+
+
+LABEL_SCHEMA = pa.schema([("episode_index", pa.int64()), ("frame_index", pa.int64()), ("x", pa.float32()),
+                          ("y", pa.float32()), ("confidence", pa.float32()), ("label", pa.string()), ("teacher", pa.string())])
+
+
+class LabelStore:
+    """Teacher annotations keyed by (episode_index, frame_index): x, y, confidence, label, teacher.
+
+    A parquet file, by default <dataset>/annotations/<teacher>.parquet; images stay in the
+    dataset. label is None for a rejected annotation (so a re-run reuses rejections too)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.rows: dict[tuple[int, int], dict] = {}
+
+    @staticmethod
+    def default_path(dataset_root: str | Path, teacher: str) -> Path:
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in teacher)
+        return Path(dataset_root) / "annotations" / f"{safe}.parquet"
+
+    def load(self) -> "LabelStore":
+        if self.path.exists():
+            for r in _read_parquet(self.path).to_pylist():
+                self.rows[(int(r["episode_index"]), int(r["frame_index"]))] = r
+        return self
+
+    def save(self) -> Path:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        rows = [self.rows[k] for k in sorted(self.rows)]
+        tmp = self.path.with_suffix(".tmp")
+        pq.write_table(pa.Table.from_pylist(rows, schema=LABEL_SCHEMA), tmp)
+        tmp.replace(self.path)
+        return self.path
+
+    def put(self, episode_index: int, frame_index: int, x: float, y: float, confidence: float,
+            label: str | None, teacher: str):
+        self.rows[(int(episode_index), int(frame_index))] = {
+            "episode_index": int(episode_index), "frame_index": int(frame_index), "x": float(x), "y": float(y),
+            "confidence": float(confidence), "label": label, "teacher": teacher}
+
+    def get(self, episode_index: int, frame_index: int) -> dict | None:
+        return self.rows.get((int(episode_index), int(frame_index)))
+
+    def __contains__(self, key) -> bool:
+        return (int(key[0]), int(key[1])) in self.rows
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+
+# ----------------------------------------------------------------------------- recording
+@dataclass
+class RecordConfig:
+    out: str = DEFAULT_DATASET  # output dataset folder (must not exist)
+    suite: str = "all"  # a tabletop suite name or "all"
+    episodes_per_task: int = DEFAULT_EPISODES_PER_TASK  # demonstrations attempted per task
+    seed: int = 0  # base demonstration seed (tabletop keeps these layouts off the 50 eval init states)
+    workers: int = 2  # worker processes, each with its own environments (0: in this process)
+    image_size: int = 128  # camera resolution (square)
+
+    def __post_init__(self):
+        if self.episodes_per_task < 1:
+            raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
+        if self.image_size < 16:
+            raise ValueError(f"image_size must be >= 16, got {self.image_size}")
+
+
+_ENVS: dict = {}  # per worker process: (suite, task_id, image_size) -> env
+
+
+def close_envs(envs) -> None:
+    """Free environments' renderers now (an EGL context freed at interpreter exit prints errors)."""
+    for env in list(envs):
+        env.close()
+        renderer = getattr(env, "renderer", None)
+        if renderer is not None:
+            renderer.close()
+            env.renderer = None
+
+
+def _record_one(job: dict) -> dict:
+    """Run one scripted demonstration; frames hold PNG bytes (encoded here, in the worker)."""
+    import tabletop
+    key = (job["suite"], job["task_id"], job["image_size"])
+    if key not in _ENVS:
+        _ENVS[key] = tabletop.make_env(job["suite"], job["task_id"], image_size=job["image_size"])
+    env = _ENVS[key]
+    expert = tabletop.ScriptedExpert(job["style"], seed=job["seed"])
+    obs, info = env.reset(seed=job["seed"])
+    expert.reset(env)
+    cols = {k: [] for k in (*LIBERO_IMAGE_KEYS, STATE_KEY, ACTION_KEY, TARGET_CENTER_KEY, TARGET_VISIBLE_KEY)}
+    success = False
+    for _ in range(env.max_episode_steps):
+        action = np.asarray(expert.act(env), np.float32)
+        cols[LIBERO_IMAGE_KEYS[0]].append(encode_png(obs["agentview_image"]))
+        cols[LIBERO_IMAGE_KEYS[1]].append(encode_png(obs["wrist_image"]))
+        cols[STATE_KEY].append(np.asarray(obs["state"], np.float32))
+        cols[ACTION_KEY].append(action)
+        cols[TARGET_CENTER_KEY].append(np.asarray(info["target_center"], np.float32))
+        cols[TARGET_VISIBLE_KEY].append(bool(info["target_visible"]))
+        obs, _, terminated, truncated, info = env.step(action)
+        if info["success"]:
+            success = True
+            break
+        if terminated or truncated:
+            break
+    frames = {k: (v if k in LIBERO_IMAGE_KEYS else np.stack(v)) for k, v in cols.items()}
+    return {**job, "success": success, "task": env.instruction, "frames": frames}
+
+
+def record_jobs(cfg: RecordConfig) -> list[dict]:
+    """Episodes in recording order: repetition-major, so every task recurs every 40 episodes
+    and the held-out tail of split_episodes covers every task; styles rotate across both."""
+    import tabletop
+    suites = list(tabletop.SUITES) if cfg.suite == "all" else [cfg.suite]
+    bad = [s for s in suites if s not in tabletop.SUITES]
+    if bad:
+        raise SystemExit(f"--suite {bad[0]}: unknown (expected 'all' or one of {', '.join(tabletop.SUITES)})")
+    tasks = [(s, t) for s in suites for t in range(len(tabletop.SUITES[s]))]
+    jobs = []
+    for rep in range(cfg.episodes_per_task):
+        for pos, (s, t) in enumerate(tasks):
+            jobs.append({"suite": s, "task_id": t, "style": (rep + pos) % len(tabletop.EXPERT_STYLES),
+                         "seed": cfg.seed * 1_000_000 + len(jobs), "image_size": cfg.image_size})
+    return jobs
+
+
+def record(out: str = DEFAULT_DATASET, suite: str = "all", episodes_per_task: int = DEFAULT_EPISODES_PER_TASK,
+           seed: int = 0, workers: int = 2, image_size: int = 128) -> Path:
+    """Record scripted multi-style demonstrations into a LeRobot v3.0 dataset; keep successes only."""
+    import tabletop
+    cfg = RecordConfig(out, suite, episodes_per_task, seed, workers, image_size)
+    out_path = Path(cfg.out)
+    if (out_path / "meta/info.json").exists():
+        raise SystemExit(f"--out {out_path}: a dataset is already there (delete it or choose another folder)")
+    jobs = record_jobs(cfg)
+    tmp = out_path.with_name(out_path.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    writer = DatasetWriter(tmp, tabletop_features(cfg.image_size), fps=FPS)
+    discarded, t0 = 0, time.time()
+    pool = mp.get_context("spawn").Pool(cfg.workers) if cfg.workers > 0 else None
+    try:
+        results = pool.imap(_record_one, jobs) if pool else map(_record_one, jobs)
+        bar = tqdm(results, total=len(jobs), desc="record", unit="ep")
+        for r in bar:
+            if not r["success"]:
+                discarded += 1
+            else:
+                writer.add_episode(r["frames"], r["task"], suite=r["suite"], task_id=r["task_id"], seed=r["seed"],
+                                   operator_id=r["style"], operator_style=tabletop.EXPERT_STYLES[r["style"]])
+            bar.set_postfix(kept=len(writer.episodes), discarded=discarded, frames=writer.num_frames)
+    finally:
+        if pool:
+            pool.terminate()
+        else:
+            close_envs(_ENVS.values())
+            _ENVS.clear()
+    if not writer.episodes:
+        raise SystemExit(f"record: all {len(jobs)} demonstrations failed; nothing written")
+    writer.close()
+    info_path = tmp / "meta/info.json"
+    info = json.loads(info_path.read_text())
+    info["tabletop"] = {**dataclasses.asdict(cfg), "attempted": len(jobs), "discarded": discarded}
+    info_path.write_text(json.dumps(info, indent=4))
+    if out_path.exists():
+        shutil.rmtree(out_path)
+    tmp.rename(out_path)
+    size = sum(f.stat().st_size for f in out_path.rglob("*") if f.is_file()) / 2**20
+    print(f"recorded {len(writer.episodes)} episodes, {writer.num_frames} frames -> {out_path} "
+          f"({size:.1f} MiB, {time.time() - t0:.0f} s); discarded {discarded} failed demonstrations")
+    return out_path
+
+
+def ensure_embedded_dataset(path: str | Path = DEFAULT_DATASET) -> Path:
+    """The embedded tabletop dataset at path, recorded with the defaults if it is missing."""
+    path = Path(path)
+    if (path / "meta/info.json").exists():
+        return path
+    print(f"embedded dataset {path} is missing: recording it with the defaults (a few minutes)")
+    return record(str(path))
+
+
+def _add_flags(parser: argparse.ArgumentParser, cls):
+    for f in dataclasses.fields(cls):
+        parser.add_argument(f"--{f.name}", type=type(f.default), default=f.default)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    _add_flags(sub.add_parser("record", help="record scripted demonstrations"), RecordConfig)
+    sub.add_parser("inspect", help="print a dataset's summary").add_argument("dataset")
+    args = parser.parse_args(argv)
+    try:
+        if args.cmd == "record":
+            kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(RecordConfig)}
+            record(**kw)
+        else:
+            ds = LeRobotDataset(args.dataset)
+            styles = sorted({str(e.get("operator_style")) for e in ds.episodes if "operator_style" in e})
+            print(json.dumps({"root": str(ds.root), "version": ds.version, "fps": ds.fps, "episodes": ds.num_episodes,
+                              "frames": ds.num_frames, "tasks": len(ds.tasks), "operator_styles": styles,
+                              "features": {k: f"{f['dtype']} {f.get('shape')}" for k, f in ds.features.items()}}, indent=1))
+    except (DatasetError, ValueError) as e:
+        raise SystemExit(f"data.py: {e}") from None
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,721 @@
+"""Embedded MuJoCo tabletop benchmark: 4 LIBERO-shaped suites x 10 tasks, scripted multi-operator expert.
+
+The paper evaluates on LIBERO (Spatial / Object / Goal / Long); it ships no simulator. This file is the small
+stand-in that ships with the code (DESIGN.md "The embedded tabletop suite"): LIBERO's interface (7-D delta action,
+8-D state, agentview + wrist RGB, 20 Hz, instruction, info["success"]) and four axes, plus per frame the agentview
+image-plane center of the object to manipulate next (the CSD teacher target, SPEC.md Stage 1, x, y in [0, 1000]).
+
+Choices (the paper is silent):
+- Scene in code (one MJCF string per task, no assets). Gripper = slide joints x, y, z + yaw hinge + two slide
+  fingers, all position actuators; grasping is friction only (cone="elliptic", impratio=10, DESIGN.md probe).
+- Action [dx, dy, dz, droll, dpitch, dyaw, gripper] in [-1, 1]: the eef position target is the current eef plus
+  ACTION_SCALE_M * (dx, dy, dz), yaw likewise with ACTION_SCALE_YAW; droll and dpitch are accepted and IGNORED (the
+  gripper only yaws); gripper +1 closes, -1 opens (LIBERO's sign), values between command a proportional opening.
+- State (8,) = eef xyz, eef axis-angle (the gripper only yaws, so (0, 0, yaw)), the two finger openings.
+- Look chosen for a from-scratch ViT at 128 px / patch 16 (DESIGN.md "Known risk"): untextured grey table, white
+  plate, brown basket, six saturated colours, 9 cm objects (top faces 20-23 px wide in the 128 px agentview), a camera
+  65 degrees above the table framing the workspace (which spans image y 140-890), no shadows, no multisampling.
+- Success (LIBERO-like, the episode terminates on it): "on"/"in" = object resting on the plate / inside the basket
+  and not touched by a finger; "stack" = on top of the other cube; "push" = moved 10 cm towards the camera;
+  "lift" = held 8 cm up. Long tasks advance `subtask` when the current predicate holds; success needs all at once.
+- target_center = projection of the current sub-task's object center; target_visible = inside the image and the
+  camera ray to that center hits the object first (the gripper can occlude it).
+- Evaluation init states: NUM_INIT_STATES per task from rng stream (suite, task, 0, i); demonstration layouts from
+  stream (suite, task, 1, seed): separate streams, so a demo never replays an evaluation state.
+- Expert: ACT-style waypoint tables (scripted_policy.py), purely time-indexed. Three operator styles differ in
+  approach side (left / right / top), approach height, speed (2x range) and gripper dwell. They are genuinely
+  multimodal in time: the per-step mean of the three styles' actions is at the mean of three different phases, so it
+  closes the fingers above or beside the object and rarely grasps (`--expert` prints its success rate).
+
+Run:
+    python tabletop.py --list
+    python tabletop.py --expert --suite all --episodes 5 --seed 0
+    python tabletop.py --bench
+"""
+import argparse
+import dataclasses
+import json
+import os
+import time
+import weakref
+from dataclasses import dataclass
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+import gymnasium
+import mujoco
+import numpy as np
+
+NUM_INIT_STATES = 50
+CONTROL_HZ = 20
+PHYSICS_DT = 0.002
+SUBSTEPS = int(round(1.0 / CONTROL_HZ / PHYSICS_DT))  # 25 physics steps per control step
+ACTION_SCALE_M = 0.02  # metres of eef motion per unit action per step (0.4 m/s at |a| = 1)
+ACTION_SCALE_YAW = 0.2  # rad per unit dyaw per step
+FINGER_OPEN = 0.07  # m, each finger's opening at gripper = -1
+HALF = 0.045  # object half size (9 cm cubes; cylinders 9 cm wide and tall)
+GRASP_Z = 0.05  # eef height when grasping a resting object (fingertips 3 cm above the table)
+PLATE_R, PLATE_H = 0.08, 0.012  # plate radius, thickness
+BASKET_IN, BASKET_WALL, BASKET_H = 0.08, 0.008, 0.06  # basket inner half size, wall thickness, wall height
+WORKSPACE = np.array([[-0.24, 0.24], [-0.21, 0.21]])  # x, y range of object centers
+EEF_LOW = np.array([-0.3, -0.3, 0.03])
+EEF_HIGH = np.array([0.3, 0.3, 0.32])
+HOME = np.array([0.0, 0.12, 0.3])
+COLORS = {"red": (0.9, 0.08, 0.08), "green": (0.1, 0.75, 0.15), "blue": (0.1, 0.25, 0.95),
+          "yellow": (0.95, 0.85, 0.1), "magenta": (0.85, 0.1, 0.8), "cyan": (0.1, 0.85, 0.9)}
+EXPERT_STYLES = ("left_low_fast", "right_mid", "top_high_slow")
+STEP_LIMITS = {"tabletop_spatial": 250, "tabletop_object": 250, "tabletop_goal": 250, "tabletop_long": 500}
+
+
+@dataclass(frozen=True)
+class Task:
+    suite: str  # suite name
+    name: str  # short task id
+    instruction: str  # the language instruction
+    objects: tuple  # ((name, shape, colour), ...) movable objects
+    receptacles: tuple  # subset of ("plate", "basket")
+    subtasks: tuple  # ((kind, object, destination), ...), kind in on/in/stack/push/lift
+    layout: tuple  # ("random",) | ("relation", landmark, relation) | ("goal",)
+
+
+# ----------------------------------------------------------------------------- tasks
+def _spatial_tasks():
+    rows = [("plate", "left", "plate"), ("plate", "right", "plate"), ("plate", "front", "basket"),
+            ("plate", "behind", "basket"), ("basket", "left", "basket"), ("basket", "right", "plate"),
+            ("basket", "front", "plate"), ("basket", "behind", "basket"), ("plate", "between", "plate"),
+            ("basket", "between", "basket")]
+    words = {"left": "left of", "right": "right of", "front": "in front of", "behind": "behind"}
+    tasks = []
+    for i, (landmark, rel, dest) in enumerate(rows):
+        where = "between the plate and the basket" if rel == "between" else f"{words[rel]} the {landmark}"
+        place = "on the plate" if dest == "plate" else "in the basket"
+        objs = (("cube_a", "cube", "red"), ("cube_b", "cube", "red"), ("cube_c", "cube", "red"))
+        tasks.append(Task("tabletop_spatial", f"spatial_{i}", f"pick up the cube {where} and place it {place}",
+                          objs, ("plate", "basket"), (("on" if dest == "plate" else "in", "cube_a", dest),),
+                          ("relation", landmark, rel)))
+    return tasks
+
+
+def _object_tasks():
+    targets = [("red", "cube"), ("green", "cube"), ("blue", "cube"), ("yellow", "cube"), ("magenta", "cube"),
+               ("red", "cylinder"), ("green", "cylinder"), ("blue", "cylinder"), ("yellow", "cylinder"),
+               ("cyan", "cylinder")]
+    names = list(COLORS)
+    tasks = []
+    for i, (col, shape) in enumerate(targets):
+        other_shape = "cylinder" if shape == "cube" else "cube"
+        c2, c3 = names[(names.index(col) + 1) % 6], names[(names.index(col) + 3) % 6]
+        objs = ((f"{col}_{shape}", shape, col), (f"{col}_{other_shape}", other_shape, col),  # same colour
+                (f"{c2}_{shape}", shape, c2), (f"{c3}_{other_shape}", other_shape, c3))  # same shape, other
+        tasks.append(Task("tabletop_object", f"object_{i}", f"put the {col} {shape} in the basket", objs,
+                          ("basket",), (("in", objs[0][0], "basket"),), ("random",)))
+    return tasks
+
+
+GOAL_OBJECTS = (("red_cube", "cube", "red"), ("blue_cube", "cube", "blue"),
+                ("green_cylinder", "cylinder", "green"), ("yellow_cylinder", "cylinder", "yellow"))
+GOAL_LAYOUT = {"red_cube": (-0.17, -0.1), "blue_cube": (0.0, -0.08), "green_cylinder": (0.17, -0.11),
+               "yellow_cylinder": (-0.03, 0.12), "plate": (-0.2, 0.09), "basket": (0.17, 0.12)}
+
+
+def _goal_tasks():
+    rows = [("put the red cube on the plate", ("on", "red_cube", "plate")),
+            ("put the red cube in the basket", ("in", "red_cube", "basket")),
+            ("put the blue cube on the plate", ("on", "blue_cube", "plate")),
+            ("put the blue cube in the basket", ("in", "blue_cube", "basket")),
+            ("put the green cylinder on the plate", ("on", "green_cylinder", "plate")),
+            ("put the green cylinder in the basket", ("in", "green_cylinder", "basket")),
+            ("stack the red cube on the blue cube", ("stack", "red_cube", "blue_cube")),
+            ("stack the blue cube on the red cube", ("stack", "blue_cube", "red_cube")),
+            ("push the blue cube to the front of the table", ("push", "blue_cube", "front")),
+            ("pick up the green cylinder", ("lift", "green_cylinder", ""))]
+    return [Task("tabletop_goal", f"goal_{i}", instr, GOAL_OBJECTS, ("plate", "basket"), (sub,), ("goal",))
+            for i, (instr, sub) in enumerate(rows)]
+
+
+def _long_tasks():
+    rows = [(("red", "cube"), "basket", ("blue", "cylinder"), "plate"),
+            (("green", "cube"), "plate", ("yellow", "cylinder"), "basket"),
+            (("blue", "cube"), "basket", ("red", "cylinder"), "plate"),
+            (("yellow", "cube"), "plate", ("green", "cylinder"), "basket"),
+            (("magenta", "cube"), "basket", ("cyan", "cylinder"), "plate"),
+            (("red", "cylinder"), "plate", ("blue", "cube"), "basket"),
+            (("green", "cylinder"), "basket", ("yellow", "cube"), "plate"),
+            (("cyan", "cylinder"), "plate", ("red", "cube"), "basket"),
+            (("blue", "cylinder"), "basket", ("magenta", "cube"), "plate"),
+            (("yellow", "cylinder"), "plate", ("green", "cube"), "basket")]
+    names = list(COLORS)
+    tasks = []
+    for i, (a, da, b, db) in enumerate(rows):
+        used = {a[0], b[0]}
+        free = [c for c in names if c not in used]
+        objs = ((f"{a[0]}_{a[1]}", a[1], a[0]), (f"{b[0]}_{b[1]}", b[1], b[0]),
+                (f"{free[i % len(free)]}_{a[1]}", a[1], free[i % len(free)]),  # same shape as the first target
+                (f"{a[0]}_{b[1]}", b[1], a[0]))  # same colour as the first target
+        place = {"plate": "on the plate", "basket": "in the basket"}
+        instr = f"put the {a[0]} {a[1]} {place[da]} and then put the {b[0]} {b[1]} {place[db]}"
+        subs = (("on" if da == "plate" else "in", objs[0][0], da), ("on" if db == "plate" else "in", objs[1][0], db))
+        tasks.append(Task("tabletop_long", f"long_{i}", instr, objs, ("plate", "basket"), subs, ("random",)))
+    return tasks
+
+
+SUITES = {"tabletop_spatial": _spatial_tasks(), "tabletop_object": _object_tasks(),
+          "tabletop_goal": _goal_tasks(), "tabletop_long": _long_tasks()}
+
+
+# ----------------------------------------------------------------------------- layouts
+# Minimum center distances (m): open fingers reach 8 cm from a grasped object's center, the flat plate can be
+# reached over, the basket walls cannot.
+MIN_DIST = {("obj", "obj"): 0.16, ("obj", "plate"): 0.16, ("basket", "obj"): 0.2, ("basket", "plate"): 0.22}
+EXTENT = {"obj": HALF, "plate": PLATE_R, "basket": BASKET_IN + BASKET_WALL}
+
+
+def _far_enough(pos, kind, items):
+    return all(np.linalg.norm(pos - p) >= MIN_DIST[tuple(sorted((kind, k)))] for p, k in items)
+
+
+def _in_ws(pos, r=0.0):
+    return WORKSPACE[0, 0] + r <= pos[0] <= WORKSPACE[0, 1] - r and WORKSPACE[1, 0] + r <= pos[1] <= WORKSPACE[1, 1] - r
+
+
+def _relation_holds(pos, land, other, rel):
+    d = pos - land
+    if rel == "left":
+        return d[0] < -0.09 and abs(d[1]) < 0.06
+    if rel == "right":
+        return d[0] > 0.09 and abs(d[1]) < 0.06
+    if rel == "front":
+        return d[1] < -0.09 and abs(d[0]) < 0.06
+    if rel == "behind":
+        return d[1] > 0.09 and abs(d[0]) < 0.06
+    seg = other - land  # between: close to the segment's middle part
+    t = np.dot(d, seg) / np.dot(seg, seg)
+    return 0.25 < t < 0.75 and np.linalg.norm(d - t * seg) < 0.05
+
+
+def sample_layout(task, rng):
+    """Returns {name: (x, y)} for objects and receptacles; raises after too many rejections."""
+    if task.layout[0] == "goal":  # one layout, per-state jitter of 1.5 cm (LIBERO-goal: same scene, new goal)
+        return {k: np.array(v) + rng.uniform(-0.015, 0.015, 2) for k, v in GOAL_LAYOUT.items()}
+    for _ in range(2000):
+        out, items = {}, []
+        for rec in task.receptacles:
+            p = rng.uniform(WORKSPACE[:, 0], WORKSPACE[:, 1])
+            if _in_ws(p, EXTENT[rec] - 0.04) and _far_enough(p, rec, items):
+                out[rec] = p
+                items.append((p, rec))
+        if len(out) < len(task.receptacles):
+            continue
+        names = [n for n, _, _ in task.objects]
+        if task.layout[0] == "relation":
+            _, land, rel = task.layout
+            other = out["basket" if land == "plate" else "plate"]
+            if rel == "between":
+                if np.linalg.norm(out["plate"] - out["basket"]) < 0.33:
+                    continue
+                p = out[land] + (other - out[land]) * rng.uniform(0.45, 0.55)
+            else:
+                step = {"left": (-1, 0), "right": (1, 0), "front": (0, -1), "behind": (0, 1)}[rel]
+                near = MIN_DIST[tuple(sorted(("obj", land)))]
+                p = out[land] + np.array(step) * rng.uniform(near + 0.01, near + 0.04) + rng.uniform(-0.02, 0.02, 2)
+            if not (_in_ws(p) and _far_enough(p, "obj", items)):
+                continue
+            out[names[0]] = p
+            items.append((p, "obj"))
+            names = names[1:]
+        for n in names:
+            for _ in range(200):
+                p = rng.uniform(WORKSPACE[:, 0], WORKSPACE[:, 1])
+                if not _far_enough(p, "obj", items):
+                    continue
+                if task.layout[0] == "relation" and _relation_holds(p, out[task.layout[1]], other, task.layout[2]):
+                    continue  # identical distractors must not satisfy the named relation
+                out[n] = p
+                items.append((p, "obj"))
+                break
+        if len(out) == len(task.objects) + len(task.receptacles):
+            return out
+    raise RuntimeError(f"could not sample a layout for task {task.name}")
+
+
+# ----------------------------------------------------------------------------- scene
+def _rgba(c):
+    return f"{c[0]} {c[1]} {c[2]} 1"
+
+
+def build_mjcf(task, image_size=128):
+    """One MJCF string per task: table, gripper, the task's objects and receptacles (positions set at reset)."""
+    objs = []
+    for name, shape, col in task.objects:
+        size = f"{HALF} {HALF} {HALF}" if shape == "cube" else f"{HALF} {HALF}"
+        gtype = "box" if shape == "cube" else "cylinder"
+        objs.append(f'<body name="{name}" pos="0 0 {HALF}"><freejoint name="{name}"/>'
+                    f'<geom name="{name}" type="{gtype}" size="{size}" rgba="{_rgba(COLORS[col])}" mass="0.08" '
+                    f'condim="4" friction="1.2 0.01 0.001"/></body>')
+    recs = []
+    if "plate" in task.receptacles:
+        recs.append(f'<body name="plate" pos="0 0 0"><geom name="plate" type="cylinder" size="{PLATE_R} '
+                    f'{PLATE_H / 2}" pos="0 0 {PLATE_H / 2}" rgba="0.97 0.97 0.97 1"/></body>')
+    if "basket" in task.receptacles:
+        a, w, h = BASKET_IN, BASKET_WALL, BASKET_H
+        col = 'rgba="0.4 0.22 0.06 1"'
+        walls = [f'<geom name="basket" type="box" size="{a + w} {a + w} 0.005" pos="0 0 0.005" {col}/>']
+        for i, (x, y, sx, sy) in enumerate([(a + w / 2, 0, w / 2, a + w), (-a - w / 2, 0, w / 2, a + w),
+                                            (0, a + w / 2, a + w, w / 2), (0, -a - w / 2, a + w, w / 2)]):
+            walls.append(f'<geom name="basket_wall{i}" type="box" size="{sx} {sy} {h / 2}" '
+                         f'pos="{x} {y} {h / 2}" {col}/>')
+        recs.append('<body name="basket" pos="0 0 0">' + "".join(walls) + "</body>")
+    pad = f'type="box" size="0.007 0.022 0.04" condim="4" friction="1.5 0.02 0.002" rgba="0.15 0.15 0.15 1"'
+    return f"""
+<mujoco model="tabletop_{task.name}">
+  <compiler angle="radian"/>
+  <option timestep="{PHYSICS_DT}" cone="elliptic" impratio="10" integrator="implicitfast"/>
+  <visual><quality shadowsize="0" offsamples="0"/><global offwidth="{image_size}" offheight="{image_size}"/>
+    <headlight ambient="0.45 0.45 0.45" diffuse="0.5 0.5 0.5" specular="0 0 0"/></visual>
+  <default><geom solref="0.004 1" solimp="0.95 0.99 0.001"/></default>
+  <worldbody>
+    <light directional="true" pos="0 0 2" dir="0 0.3 -1" diffuse="0.4 0.4 0.4" specular="0 0 0" castshadow="false"/>
+    <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.5" rgba="0.05 0.05 0.05 1"/>
+    <geom name="table" type="box" size="0.42 0.32 0.02" pos="0 0.02 -0.02" rgba="0.5 0.5 0.5 1"/>
+    <camera name="agentview" pos="0 -0.507 1.128" xyaxes="1 0 0 0 0.906 0.423" fovy="26"/>
+    <body name="gripper" pos="0 0 0" gravcomp="1">
+      <joint name="gx" type="slide" axis="1 0 0" range="{EEF_LOW[0]} {EEF_HIGH[0]}" armature="0.5"/>
+      <joint name="gy" type="slide" axis="0 1 0" range="{EEF_LOW[1]} {EEF_HIGH[1]}" armature="0.5"/>
+      <joint name="gz" type="slide" axis="0 0 1" range="{EEF_LOW[2] - 0.02} {EEF_HIGH[2]}" armature="0.5"/>
+      <joint name="gyaw" type="hinge" axis="0 0 1" range="-3.2 3.2" armature="0.05"/>
+      <geom name="palm" type="box" size="0.085 0.025 0.012" pos="0 0 0.075" mass="0.8" rgba="0.15 0.15 0.15 1"/>
+      <geom name="wrist_link" type="cylinder" size="0.015 0.05" pos="0 0 0.13" mass="0.1" rgba="0.15 0.15 0.15 1"/>
+      <site name="eef" pos="0 0 0" size="0.005" rgba="0 0 0 0"/>
+      <camera name="wrist" pos="0 -0.07 0.065" xyaxes="1 0 0 0 0.94 0.34" fovy="80"/>
+      <body name="finger_l" gravcomp="1"><joint name="fl" type="slide" axis="-1 0 0" range="0 {FINGER_OPEN}"/>
+        <geom name="finger_l" {pad} pos="-0.007 0 0.022" mass="0.05"/></body>
+      <body name="finger_r" gravcomp="1"><joint name="fr" type="slide" axis="1 0 0" range="0 {FINGER_OPEN}"/>
+        <geom name="finger_r" {pad} pos="0.007 0 0.022" mass="0.05"/></body>
+    </body>
+    {"".join(recs)}
+    {"".join(objs)}
+  </worldbody>
+  <contact><exclude body1="finger_l" body2="finger_r"/></contact>
+  <actuator>
+    <position name="ax" joint="gx" kp="3000" kv="120" ctrlrange="{EEF_LOW[0]} {EEF_HIGH[0]}"/>
+    <position name="ay" joint="gy" kp="3000" kv="120" ctrlrange="{EEF_LOW[1]} {EEF_HIGH[1]}"/>
+    <position name="az" joint="gz" kp="3000" kv="120" ctrlrange="{EEF_LOW[2] - 0.02} {EEF_HIGH[2]}"/>
+    <position name="ayaw" joint="gyaw" kp="40" kv="3" ctrlrange="-3.2 3.2"/>
+    <position name="afl" joint="fl" kp="400" kv="12" forcerange="-12 12" ctrlrange="0 {FINGER_OPEN}"/>
+    <position name="afr" joint="fr" kp="400" kv="12" forcerange="-12 12" ctrlrange="0 {FINGER_OPEN}"/>
+  </actuator>
+</mujoco>"""
+
+
+# ----------------------------------------------------------------------------- environment
+def _episode_rng(task, stream, i):
+    """stream 0 = evaluation init states, stream 1 = demonstration seeds (never the same generator state)."""
+    suite_id = list(SUITES).index(task.suite)
+    return np.random.default_rng([suite_id, int(task.name.split("_")[1]), stream, int(i)])
+
+
+class TabletopEnv(gymnasium.Env):
+    """One task of one suite. obs: agentview_image, wrist_image (S, S, 3) uint8, state (8,) float32."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
+
+    def __init__(self, task, image_size=128, render=True):
+        self.task, self.suite, self.task_id = task, task.suite, SUITES[task.suite].index(task)
+        self.instruction, self.max_episode_steps = task.instruction, STEP_LIMITS[task.suite]
+        self.image_size, self.render_images = image_size, render
+        self.model = mujoco.MjModel.from_xml_string(build_mjcf(task, image_size))
+        self.data = mujoco.MjData(self.model)
+        self.names = [n for n, _, _ in task.objects]
+        body = lambda n: mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, n)
+        self.body = {n: body(n) for n in self.names + list(task.receptacles)}
+        self.geom_body = self.model.geom_bodyid.copy()
+        self.fingers = {mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, f) for f in ("finger_l", "finger_r")}
+        self.qadr = {n: self.model.jnt_qposadr[self.model.body_jntadr[self.body[n]]] for n in self.names}
+        self.cam = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_CAMERA, "agentview")
+        self.renderer = None
+        S = image_size
+        spaces = {"state": gymnasium.spaces.Box(-np.inf, np.inf, (8,), np.float32)}
+        if render:
+            spaces["agentview_image"] = gymnasium.spaces.Box(0, 255, (S, S, 3), np.uint8)
+            spaces["wrist_image"] = gymnasium.spaces.Box(0, 255, (S, S, 3), np.uint8)
+        self.observation_space = gymnasium.spaces.Dict(spaces)
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (7,), np.float32)
+
+    # --- reset / step
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        options = options or {}
+        if "init_state" in options:
+            i = int(options["init_state"])
+            if not 0 <= i < NUM_INIT_STATES:
+                raise ValueError(f"init_state must be in [0, {NUM_INIT_STATES}), got {i}")
+            rng = _episode_rng(self.task, 0, i)
+        else:
+            rng = _episode_rng(self.task, 1, 0 if seed is None else seed)
+        layout = sample_layout(self.task, rng)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
+        for r in self.task.receptacles:
+            m.body_pos[self.body[r]] = [*layout[r], 0.0]
+        for n in self.names:
+            d.qpos[self.qadr[n]:self.qadr[n] + 7] = [*layout[n], HALF, 1, 0, 0, 0]
+        d.qpos[:4] = [*HOME, 0.0]
+        d.qpos[4:6] = FINGER_OPEN
+        d.ctrl[:] = [*HOME, 0.0, FINGER_OPEN, FINGER_OPEN]
+        mujoco.mj_step(m, d, nstep=10)  # settle contacts
+        self.init_pos = {n: d.xpos[self.body[n]].copy() for n in self.names}
+        self.steps, self.subtask, self.first_lifted, self.first_touched = 0, 0, None, None
+        self.held_target, self._success = False, False
+        return self._obs(), self._info()
+
+    def step(self, action):
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (7,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"action must be 7 finite numbers [dx,dy,dz,droll,dpitch,dyaw,gripper], got {action!r}")
+        a = np.clip(a, -1.0, 1.0)
+        d = self.data
+        goal = np.clip(d.qpos[:3] + a[:3] * ACTION_SCALE_M, EEF_LOW, EEF_HIGH)
+        finger = FINGER_OPEN * (1.0 - a[6]) / 2.0
+        d.ctrl[:] = [*goal, d.qpos[3] + a[5] * ACTION_SCALE_YAW, finger, finger]  # a[3], a[4] ignored
+        mujoco.mj_step(self.model, d, nstep=SUBSTEPS)
+        self.steps += 1
+        self._track()
+        truncated = self.steps >= self.max_episode_steps and not self._success
+        return self._obs(), float(self._success), self._success, truncated, self._info()
+
+    # --- observation
+    def state(self):
+        q = self.data.qpos
+        return np.array([q[0], q[1], q[2], 0.0, 0.0, q[3], q[4], q[5]], dtype=np.float32)
+
+    def render_camera(self, camera):
+        if self.renderer is None:
+            self.renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+            weakref.finalize(self, self.renderer.close)  # free the GL context before interpreter teardown
+            for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
+                         mujoco.mjtRndFlag.mjRND_SKYBOX):
+                self.renderer.scene.flags[flag] = 0
+        self.renderer.update_scene(self.data, camera=camera)
+        return self.renderer.render().copy()
+
+    def render(self):
+        return self.render_camera("agentview")
+
+    def close(self):
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
+
+    def _obs(self):
+        obs = {"state": self.state()}
+        if self.render_images:
+            obs["agentview_image"] = self.render_camera("agentview")
+            obs["wrist_image"] = self.render_camera("wrist")
+        return obs
+
+    def target_name(self):
+        subs = self.task.subtasks
+        return subs[min(self.subtask, len(subs) - 1)][1]
+
+    def project(self, point):
+        """World point -> ((x, y) in [0, 1000] on the agentview image, x right, y down), depth > 0 in front."""
+        d = self.data
+        R = d.cam_xmat[self.cam].reshape(3, 3)
+        v = R.T @ (np.asarray(point) - d.cam_xpos[self.cam])  # camera frame: x right, y up, looks along -z
+        f = 1.0 / np.tan(np.deg2rad(self.model.cam_fovy[self.cam]) / 2)
+        depth = -v[2]
+        xy = np.array([500 * (1 + f * v[0] / depth), 500 * (1 - f * v[1] / depth)], dtype=np.float32)
+        return xy, depth
+
+    def _info(self):
+        name = self.target_name()
+        p = self.data.xpos[self.body[name]]
+        xy, depth = self.project(p)
+        visible = bool(depth > 0 and np.all((xy >= 0) & (xy <= 1000)))
+        if visible:  # occlusion test: the first geom on the camera ray must belong to the target
+            geom = np.zeros(1, np.int32)
+            origin = self.data.cam_xpos[self.cam]
+            mujoco.mj_ray(self.model, self.data, origin, p - origin, None, 1, -1, geom)
+            visible = bool(geom[0] >= 0 and self.geom_body[geom[0]] == self.body[name])
+        return {"success": self._success, "target_center": np.clip(xy, 0, 1000), "target_visible": visible,
+                "subtask": self.subtask, "instruction": self.instruction, "grasped": self.grasped()}
+
+    # --- contacts, sub-task progress, success, failure analysis
+    def _finger_contacts(self):
+        """{object name: set of finger geom ids touching it}."""
+        d, out = self.data, {}
+        g1, g2 = d.contact.geom1[:d.ncon], d.contact.geom2[:d.ncon]
+        for a, b in zip(g1, g2):
+            if a in self.fingers or b in self.fingers:
+                finger, other = (a, b) if a in self.fingers else (b, a)
+                body = self.geom_body[other]
+                for n in self.names:
+                    if self.body[n] == body:
+                        out.setdefault(n, set()).add(int(finger))
+        return out
+
+    def grasped(self):
+        """Name of the object pinched by both fingers and off the table, else None."""
+        for n, f in self._finger_contacts().items():
+            if len(f) == 2 and self.data.xpos[self.body[n]][2] > HALF + 0.01:
+                return n
+        return None
+
+    def _holds(self, sub, touching):
+        kind, obj, dest = sub
+        p = self.data.xpos[self.body[obj]]
+        free = obj not in touching
+        if kind == "on":
+            c = self.model.body_pos[self.body["plate"]]
+            return free and np.linalg.norm(p[:2] - c[:2]) < PLATE_R - 0.01 and p[2] < PLATE_H + HALF + 0.02
+        if kind == "in":
+            c = self.model.body_pos[self.body["basket"]]
+            return free and np.all(np.abs(p[:2] - c[:2]) < BASKET_IN) and p[2] < 0.01 + HALF + 0.03
+        if kind == "stack":
+            q = self.data.xpos[self.body[dest]]
+            return free and np.linalg.norm(p[:2] - q[:2]) < 0.035 and 2 * HALF - 0.01 < p[2] - q[2] < 2 * HALF + 0.02
+        if kind == "push":
+            return p[1] < self.init_pos[obj][1] - 0.10 and p[2] < HALF + 0.01
+        if kind == "lift":
+            return p[2] > HALF + 0.08 and len(touching.get(obj, ())) == 2
+        raise ValueError(f"unknown sub-task kind {kind!r}")
+
+    def _track(self):
+        touching, subs, before = self._finger_contacts(), self.task.subtasks, self.subtask
+        while self.subtask < len(subs) and self._holds(subs[self.subtask], touching):
+            self.subtask += 1
+        self._success = self.subtask == len(subs) and all(self._holds(s, touching) for s in subs)
+        if self.subtask != before:  # failure analysis is per sub-task: forget what the last one touched
+            self.first_lifted, self.first_touched, self.held_target = None, None, False
+        if self.first_touched is None and touching:
+            self.first_touched = next(iter(touching))
+        held = self.grasped()
+        if held is not None and self.data.xpos[self.body[held]][2] > HALF + 0.025:
+            self.first_lifted = self.first_lifted or held
+            self.held_target = self.held_target or held == self.target_name()
+
+    def failure_reason(self):
+        """'none' on success; else the first thing that went wrong, judged on the current sub-task's target."""
+        if self._success:
+            return "none"
+        kind = self.task.subtasks[min(self.subtask, len(self.task.subtasks) - 1)][0]
+        first = self.first_touched if kind == "push" else self.first_lifted
+        if first is not None and first != self.target_name() and not self.held_target:
+            return "wrong_object"
+        if first is None:
+            return "nothing_grasped"
+        if self.held_target and self.grasped() != self.target_name():
+            return "dropped"
+        return "other"
+
+
+def make_env(suite, task_id, image_size=128, render=True):
+    if suite not in SUITES:
+        raise ValueError(f"unknown suite {suite!r}; expected one of {list(SUITES)}")
+    if not 0 <= task_id < len(SUITES[suite]):
+        raise ValueError(f"task_id must be in [0, {len(SUITES[suite])}) for {suite}, got {task_id}")
+    if image_size < 16:
+        raise ValueError(f"image_size must be >= 16, got {image_size}")
+    return TabletopEnv(SUITES[suite][task_id], image_size=image_size, render=render)
+
+
+# ----------------------------------------------------------------------------- scripted expert
+@dataclass(frozen=True)
+class Style:
+    side: float  # x offset (m) of the approach hover point from the object: the side the gripper comes from
+    yaw: float  # gripper yaw during the task (rad); fingers close along x at 0, along y at pi/2
+    hover: float  # approach height (m, eef z) above which the gripper lines up before descending
+    carry: float  # transport height (m, eef z)
+    speed: float  # m per control step along a segment
+    close: int  # steps waited with the gripper closing before lifting
+    open: int  # steps waited with the gripper opening after placing
+    pause: int  # steps the operator hesitates above the object before going in
+
+
+STYLES = (Style(side=-0.08, yaw=np.pi / 2, hover=0.14, carry=0.17, speed=0.0145, close=5, open=4, pause=0),
+          Style(side=0.08, yaw=np.pi / 2, hover=0.19, carry=0.2, speed=0.0105, close=9, open=6, pause=3),
+          Style(side=0.0, yaw=0.0, hover=0.25, carry=0.24, speed=0.0085, close=13, open=8, pause=10))
+
+# Waypoint tables (ACT scripted_policy style). "to": the reference point, resolved when the row starts:
+# target / dest (the sub-task's object / destination), behind / pushed (push start / end), here (stay).
+# "z": named height; "side": add the style's side offset; "wait": hold for the style's dwell.
+PICK = [{"to": "target", "side": True, "z": "hover", "grip": -1},  # line up on the style's side, above
+        {"to": "here", "wait": "pause", "grip": -1},  # hesitate (style-dependent)
+        {"to": "target", "z": "pregrasp", "grip": -1},  # slide in over the object, fingertips above its top
+        {"to": "target", "z": "grasp", "grip": -1},  # descend around the object
+        {"to": "here", "wait": "close", "grip": 1},  # close the fingers
+        {"to": "here", "z": "carry", "grip": 1}]  # lift
+PLACE = [{"to": "dest", "z": "carry", "grip": 1},  # transport
+         {"to": "dest", "z": "place", "grip": 1},  # lower onto the destination
+         {"to": "here", "wait": "open", "grip": -1},  # release
+         {"to": "here", "z": "retreat", "grip": -1}]  # back off upwards
+PUSH = [{"to": "behind", "side": True, "z": "hover", "grip": 1},
+        {"to": "behind", "z": "push", "grip": 1},
+        {"to": "pushed", "z": "push", "grip": 1},
+        {"to": "here", "z": "retreat", "grip": 1}]
+HOLD = [{"to": "here", "wait": "hold", "grip": 1}]
+TABLES = {"on": PICK + PLACE, "in": PICK + PLACE, "stack": PICK + PLACE, "push": PUSH, "lift": PICK + HOLD}
+
+
+class ScriptedExpert:
+    """Privileged expert: follows the style's waypoint tables with linear interpolation, 20 Hz."""
+
+    def __init__(self, style, seed=None):
+        if not 0 <= style < len(STYLES):
+            raise ValueError(f"style must be in [0, {len(STYLES)}) ({EXPERT_STYLES}), got {style}")
+        rng = np.random.default_rng(seed)
+        base = STYLES[style]
+        jitter = lambda v, s: v + rng.uniform(-s, s) if seed is not None else v
+        self.style = dataclasses.replace(base, side=jitter(base.side, 0.01), hover=jitter(base.hover, 0.01),
+                                         speed=jitter(base.speed, base.speed * 0.08))
+
+    def reset(self, env, subtasks=None):
+        """subtasks: override the task's sub-tasks (a counterfactual operator, e.g. one that picks a distractor)."""
+        self.subtasks = env.task.subtasks if subtasks is None else tuple(subtasks)
+        self.rows = [(i, row) for i, sub in enumerate(self.subtasks) for row in TABLES[sub[0]]]
+        self.row, self.k, self.path, self.planned = -1, 0, None, None
+
+    def _height(self, name, env, sub):
+        st = self.style
+        if name == "place":
+            kind, _, dest = sub
+            surface = {"on": PLATE_H, "in": 0.01}.get(kind)
+            surface = env.data.xpos[env.body[dest]][2] + HALF if surface is None else surface
+            return surface + GRASP_Z + 0.012
+        return {"hover": st.hover, "pregrasp": 2 * HALF + 0.035, "grasp": GRASP_Z, "carry": st.carry,
+                "push": GRASP_Z - 0.005,
+                "retreat": max(st.hover, 0.15)}[name]
+
+    def _start_row(self, env):
+        sub_i, row = self.rows[self.row]
+        sub = self.subtasks[sub_i]
+        eef = env.data.qpos[:3].copy() if self.planned is None else self.planned  # own plan, not the shared eef
+        obj = env.data.xpos[env.body[sub[1]]]
+        ref = {"target": obj[:2], "here": eef[:2],
+               "dest": env.data.xpos[env.body[sub[2]]][:2] if sub[2] in env.body else obj[:2],
+               "behind": obj[:2] + [0, HALF + 0.035], "pushed": env.init_pos[sub[1]][:2] - [0, 0.08]}[row["to"]]
+        goal = np.array([*ref, self._height(row["z"], env, sub) if "z" in row else eef[2]])
+        goal[0] += self.style.side if row.get("side") else 0.0
+        if "wait" in row:
+            st = self.style
+            n = max(1, {"close": st.close, "open": st.open, "pause": st.pause, "hold": 10}[row["wait"]])
+        else:
+            n = max(3, int(np.ceil(np.linalg.norm(goal - eef) / self.style.speed)),
+                    int(np.ceil(abs(self.style.yaw - env.data.qpos[3]) / (0.6 * ACTION_SCALE_YAW))))
+        self.path, self.planned, self.k = (eef, goal, n), goal, 0
+
+    def act(self, env):
+        if (self.row < 0 or self.k >= self.path[2]) and self.row + 1 < len(self.rows):
+            self.row += 1  # time-indexed: rows chain planned waypoints, so each operator keeps its own clock
+            self._start_row(env)
+        start, goal, n = self.path
+        self.k += 1
+        wp = start + (goal - start) * min(self.k / n, 1.0)
+        a = np.zeros(7, dtype=np.float32)
+        a[:3] = np.clip((wp - env.data.qpos[:3]) / ACTION_SCALE_M, -1, 1)
+        a[5] = np.clip((self.style.yaw - env.data.qpos[3]) / ACTION_SCALE_YAW, -1, 1)
+        a[6] = self.rows[self.row][1]["grip"]
+        return a
+
+
+# ----------------------------------------------------------------------------- expert check, bench, CLI
+def rollout(env, experts, seed=None, init_state=None):
+    """One episode driven by the experts' per-step mean action (one expert: that expert; all three styles: the
+    mean-seeking strawman, each expert keeping its own clock). Returns (success, steps, failure_reason)."""
+    env.reset(seed=seed, options=None if init_state is None else {"init_state": init_state})
+    for e in experts:
+        e.reset(env)
+    for t in range(env.max_episode_steps):
+        _, _, terminated, truncated, info = env.step(np.mean([e.act(env) for e in experts], axis=0))
+        if terminated or truncated:
+            break
+    return bool(info["success"]), t + 1, env.failure_reason()
+
+
+def check_expert(suite, episodes, seed, progress=None):
+    """Every style and the style-averaged policy on `episodes` demo seeds of each task of `suite`."""
+    by_style, averaged, steps = {s: [] for s in EXPERT_STYLES}, [], []
+    for task_id in range(len(SUITES[suite])):
+        env = make_env(suite, task_id, render=False)
+        for ep in range(seed, seed + episodes):
+            for s, name in enumerate(EXPERT_STYLES):
+                ok, n, _ = rollout(env, [ScriptedExpert(s, seed=ep)], seed=ep)
+                by_style[name].append(ok)
+                steps.append(n)
+            experts = [ScriptedExpert(s, seed=ep) for s in range(len(EXPERT_STYLES))]
+            averaged.append(rollout(env, experts, seed=ep)[0])
+            if progress is not None:
+                progress.update(1)
+                progress.set_postfix(suite=suite, success=np.mean([v for l in by_style.values() for v in l]),
+                                     averaged=np.mean(averaged))
+    return {"success": float(np.mean([v for l in by_style.values() for v in l])),
+            "by_style": {k: float(np.mean(v)) for k, v in by_style.items()},
+            "averaged_styles": float(np.mean(averaged)), "steps_per_episode": float(np.mean(steps))}
+
+
+def bench(steps=400, image_size=128):
+    """Control steps per second in one process (wall clock and CPU time), without and with both cameras."""
+    out = {}
+    for render in (False, True):
+        env = make_env("tabletop_long", 0, image_size=image_size, render=render)
+        expert = ScriptedExpert(0, seed=0)
+        env.reset(seed=0)
+        expert.reset(env)
+        env.step(expert.act(env))  # warm-up (renderer context creation)
+        wall, cpu = time.perf_counter(), time.process_time()
+        for _ in range(steps):
+            env.step(expert.act(env))
+        key = "render" if render else "no_render"
+        out[f"steps_per_s_{key}"] = steps / (time.perf_counter() - wall)
+        out[f"steps_per_cpu_s_{key}"] = steps / (time.process_time() - cpu)
+        env.close()
+    return out
+
+
+@dataclass
+class CLIConfig:
+    list: bool = False  # print suites, tasks and instructions
+    expert: bool = False  # run the scripted expert check and print one JSON line
+    bench: bool = False  # print env steps/s (no rendering, and two 128 px cameras) as JSON
+    suite: str = "all"  # a suite name or "all"
+    episodes: int = 2  # episodes per task and style for --expert
+    seed: int = 0  # first demonstration seed for --expert
+    image_size: int = 128  # camera resolution for --bench
+
+    def __post_init__(self):
+        if self.suite != "all" and self.suite not in SUITES:
+            raise SystemExit(f"--suite must be 'all' or one of {list(SUITES)}, got {self.suite!r}")
+        if self.episodes < 1:
+            raise SystemExit(f"--episodes must be >= 1, got {self.episodes}")
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for f in dataclasses.fields(CLIConfig):
+        if f.type is bool or f.type == "bool":
+            p.add_argument(f"--{f.name}", action="store_true")
+        else:
+            p.add_argument(f"--{f.name}", type=type(f.default), default=f.default)
+    return CLIConfig(**vars(p.parse_args(argv)))
+
+
+def main(argv=None):
+    cfg = parse_args(argv)
+    suites = list(SUITES) if cfg.suite == "all" else [cfg.suite]
+    if cfg.list:
+        for s in suites:
+            print(f"{s} (step limit {STEP_LIMITS[s]})")
+            for i, t in enumerate(SUITES[s]):
+                print(f"  {i}: {t.instruction}")
+    if cfg.bench:
+        print(json.dumps(bench(image_size=cfg.image_size)))
+    if cfg.expert:
+        from tqdm import tqdm
+        with tqdm(total=sum(len(SUITES[s]) for s in suites) * cfg.episodes, desc="expert") as bar:
+            result = {s: check_expert(s, cfg.episodes, cfg.seed, bar) for s in suites}
+        print(json.dumps(result))
+    if not (cfg.list or cfg.bench or cfg.expert):
+        raise SystemExit("nothing to do: pass --list, --expert or --bench")
+
+
+if __name__ == "__main__":
+    main()

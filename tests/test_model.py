@@ -1,0 +1,176 @@
+"""model.py: flow convention, KL, cached sampling, truncation/freezing/gradients, save/load, CSD transfer, presets."""
+import hashlib
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import model as M
+
+TINY_TOKENIZER_SHA256 = "57ad23fe3126d2076ff222632e9eb99737ec1c2cc8aedae5b375643d7437b559"  # tokenizers 0.23.3
+SMALL = dict(image_size=64, chunk_size=8, n_action_steps=4, latent_dim=8, cvae_layers=1, cvae_ff=256)
+
+
+def make_batch(policy, B=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    cfg = policy.cfg
+    tokens, mask = policy.tokenize(["pick up the red cube left of the plate", "push the blue ball"][:B])
+    pad = torch.zeros(B, cfg.chunk_size, dtype=torch.bool)
+    pad[0, -3:] = True  # episode ended 3 steps before the chunk's end
+    return dict(images=torch.rand(B, cfg.num_cameras, 3, cfg.image_size, cfg.image_size, generator=g),
+                lang_tokens=tokens, lang_mask=mask, state=torch.randn(B, cfg.state_dim, generator=g),
+                actions=torch.randn(B, cfg.chunk_size, cfg.action_dim, generator=g), action_is_pad=pad)
+
+
+@pytest.fixture(scope="module")
+def policy():
+    torch.manual_seed(0)
+    return M.XSVLA(M.XSVLAConfig.preset("tiny", **SMALL)).eval()
+
+
+# --- flow convention: A_tau = (1 - tau) eps + tau A, tau 0 -> 1 ------------------------------------------------
+def test_flow_convention_integrates_analytic_fields():
+    x0 = torch.zeros(3, 2)
+    const = lambda x, tau: torch.full_like(x, 2.5)  # noqa: E731
+    assert torch.equal(M.integrate(const, x0, 8), x0 + 2.5)  # dt = 1/8 is exact in binary: no rounding at all
+    assert torch.allclose(M.integrate(const, x0, 10), x0 + 2.5, atol=1e-6)
+    quad = lambda x, tau: 3 * tau[:, None] ** 2 * torch.ones_like(x)  # noqa: E731  integral over [0, 1] is 1
+    assert torch.allclose(M.integrate(quad, x0, 10, "midpoint"), x0 + 1, atol=1e-2)
+    # Euler from tau = 0 evaluates the left end of each step: sum_k 0.1 * 3 (k/10)^2 = 0.855 (1 - tau would differ)
+    assert torch.allclose(M.integrate(quad, x0, 10, "euler"), x0 + 0.855, atol=1e-5)
+
+
+def test_interpolation_endpoints_and_beta_tau():
+    eps, A = torch.randn(4, 8, 7), torch.randn(4, 8, 7)
+    a0, u = M.interpolate(eps, A, torch.zeros(4))
+    a1, _ = M.interpolate(eps, A, torch.ones(4))
+    assert torch.equal(a0, eps) and torch.equal(a1, A) and torch.equal(u, A - eps)
+    cfg = M.XSVLAConfig()
+    torch.manual_seed(3)
+    t1 = M.sample_tau(10000, cfg)
+    torch.manual_seed(3)
+    assert torch.equal(t1, M.sample_tau(10000, cfg))
+    assert (t1 > 0).all() and (t1 < 1).all() and t1.max() <= cfg.tau_max
+    assert t1.mean() < 0.45  # Beta(1, 1.5) mean 0.4: SmolVLA's emphasis on the noisy end, in our convention
+
+
+# --- KL and the deployment latent ------------------------------------------------------------------------------
+def test_kl_zero_at_prior_positive_elsewhere():
+    zero = torch.zeros(5, 8)
+    assert M.kl_divergence(zero, zero).item() == 0.0
+    assert M.kl_divergence(zero + 0.3, zero).item() > 0 and M.kl_divergence(zero, zero - 0.5).item() > 0
+
+
+def test_inference_bypasses_cvae_and_uses_z_zero(policy):
+    seen = []
+    h1 = policy.cvae.register_forward_hook(lambda *a: seen.append("cvae"))
+    h2 = policy.z_proj.register_forward_hook(lambda mod, inp, out: seen.append(inp[0].clone()))
+    try:
+        policy.sample_actions(make_batch(policy), num_steps=2)
+    finally:
+        h1.remove(), h2.remove()
+    assert "cvae" not in [s for s in seen if isinstance(s, str)]
+    assert len(seen) >= 1 and all(torch.equal(z, torch.zeros_like(z)) for z in seen)
+
+
+def test_cached_prefix_equals_recomputed_prefix(policy):
+    batch, noise = make_batch(policy), torch.randn(2, policy.cfg.chunk_size, policy.cfg.action_dim)
+    cached = policy.sample_actions(batch, noise=noise)
+    recomputed = policy.sample_actions(batch, noise=noise, cache_prefix=False)
+    assert torch.allclose(cached, recomputed, atol=1e-5)
+    assert torch.equal(cached, policy.sample_actions(batch, noise=noise))  # deterministic given the noise
+
+
+# --- truncation, freezing, gradients ---------------------------------------------------------------------------
+def test_truncation_keeps_exactly_n_layers():
+    vlm, _ = M.load_vlm("tiny", 64)
+    M.truncate_text_layers(vlm, 3)
+    assert len(vlm.model.text_model.layers) == 3 and vlm.config.text_config.num_hidden_layers == 3
+    with pytest.raises(ValueError, match="num_vlm_layers=5"):
+        M.truncate_text_layers(vlm, 5)
+
+
+def test_gradients_frozen_none_trainable_finite():
+    torch.manual_seed(0)
+    p = M.XSVLA(M.XSVLAConfig.preset("tiny", freeze_vision=True, **SMALL)).train()
+    assert not p.vlm.vision_model.training  # frozen parts stay in eval mode
+    loss, metrics = p(make_batch(p), kl_weight=0.5)
+    assert {"loss", "flow_loss", "kl"} <= set(metrics) and metrics["kl"] > 0
+    loss.backward()
+    frozen = [n for n, q in p.named_parameters() if not q.requires_grad]
+    assert any(n.startswith("vlm.vision_model.") for n in frozen)
+    assert all(q.grad is None for q in p.parameters() if not q.requires_grad)
+    bad = [n for n, q in p.named_parameters() if q.requires_grad and (q.grad is None or not q.grad.isfinite().all())]
+    assert bad == []
+
+
+def test_padded_actions_do_not_count(policy, monkeypatch):
+    batch = make_batch(policy)
+    noise, tau = torch.randn_like(batch["actions"]), torch.full((2,), 0.3)
+    monkeypatch.setattr(policy, "velocity", lambda prefix, x, t: torch.zeros_like(x))  # loss sees only the target
+    base, _ = policy(batch, noise=noise, tau=tau, z_mode="zero")
+    batch["actions"][0, -3:] += 100.0  # padded steps only
+    moved, _ = policy(batch, noise=noise, tau=tau, z_mode="zero")
+    assert torch.equal(base, moved)
+    batch["actions"][0, 0] += 100.0  # a real step
+    assert policy(batch, noise=noise, tau=tau, z_mode="zero")[0] > base + 1
+
+
+# --- checkpoints and transfer ----------------------------------------------------------------------------------
+def test_save_load_reproduces_actions_bit_for_bit(policy, tmp_path):
+    stats = {"observation.state": {"mean": [0.0] * 8, "std": [1.0] * 8}, "action": {"mean": np.zeros(7)}}
+    policy.save_pretrained(tmp_path / "ckpt", stats=stats, train_config={"steps": 2})
+    policy.save_pretrained(tmp_path / "ckpt", stats=stats)  # overwriting an existing checkpoint is atomic too
+    loaded = M.XSVLA.from_pretrained(tmp_path / "ckpt").eval()
+    batch, noise = make_batch(policy), torch.randn(2, policy.cfg.chunk_size, policy.cfg.action_dim)
+    assert torch.equal(policy.sample_actions(batch, noise=noise), loaded.sample_actions(batch, noise=noise))
+    assert loaded.stats["observation.state"]["std"] == [1.0] * 8
+    assert json.loads((tmp_path / "ckpt" / "config.json").read_text())["xsvla"]["chunk_size"] == 8
+    with pytest.raises(ValueError, match="action_dim = 7"):
+        policy.save_pretrained(tmp_path / "bad", stats={"action": {"mean": [0.0] * 6}})
+
+
+def test_tiny_tokenizer_is_reproduced_exactly():
+    a, b = M.build_tiny_tokenizer(["Return only the label"]), M.build_tiny_tokenizer(["Return only the label"])
+    assert a.backend_tokenizer.to_str() == b.backend_tokenizer.to_str() and len(a) == M.TINY_VOCAB
+    base = M.build_tiny_tokenizer().backend_tokenizer.to_str().encode()  # pinned: same bytes in every process
+    assert hashlib.sha256(base).hexdigest() == TINY_TOKENIZER_SHA256
+    _, proc = M.load_vlm("tiny", 64)
+    text = proc.tokenizer.apply_chat_template([{"role": "user", "content": [{"type": "image"}, {"type": "text",
+                                               "text": "pick up the cube"}]}], add_generation_prompt=True,
+                                              tokenize=False)
+    ids = proc(text=[text], images=[[np.zeros((64, 64, 3), np.uint8)]], return_tensors="pt")["input_ids"]
+    assert (ids == 3).sum() == 4  # 4x4 patches, pixel shuffle 2 -> 4 image tokens
+
+
+def test_load_csd_backbone_copies_reports_and_refuses(tmp_path):
+    torch.manual_seed(1)
+    csd, proc = M.load_vlm("tiny", 64, extra_corpus=["Identify the physical object"])
+    csd.save_pretrained(tmp_path / "csd")
+    proc.save_pretrained(tmp_path / "csd")
+    p = M.XSVLA(M.XSVLAConfig.preset("tiny", num_vlm_layers=2, **SMALL))
+    report = M.load_csd_backbone(p, tmp_path / "csd")
+    src = csd.state_dict()
+    for name in ("vision_model.embeddings.patch_embedding.weight", "connector.modality_projection.proj.weight",
+                 "text_model.embed_tokens.weight", "text_model.layers.1.mlp.down_proj.weight"):
+        assert "vlm." + name in report["copied"] and torch.equal(p.vlm.state_dict()[name], src["model." + name])
+    reasons = dict(report["skipped"])
+    assert "LM head" in reasons["lm_head.weight"]
+    assert "beyond num_vlm_layers=2" in reasons["model.text_model.layers.3.mlp.up_proj.weight"]
+    assert any(n.startswith("expert.") for n in report["policy_only"])
+    assert p.processor.tokenizer.backend_tokenizer.to_str() == proc.tokenizer.backend_tokenizer.to_str()
+    other, other_proc = M.load_vlm("tiny", 32)  # 2x2 patches: the position table does not fit
+    other.save_pretrained(tmp_path / "bad")
+    other_proc.save_pretrained(tmp_path / "bad")
+    with pytest.raises(ValueError, match=r"position_embedding.weight has shape \(4, 128\).*expects \(16, 128\)"):
+        M.load_csd_backbone(p, tmp_path / "bad")
+
+
+def test_paper_preset_builds_from_config_without_download():
+    vlm, processor = M.load_vlm(M.PAPER_VLM, pretrained=False)
+    assert processor is None
+    assert round(sum(q.numel() for q in vlm.parameters()) / 1e6, 1) == 256.5
+    p = M.XSVLA(M.XSVLAConfig.preset("paper", pretrained=False), vlm)
+    assert len(p.vlm.text_model.layers) == 16 and len(p.expert) == 16
+    assert p.expert[0].q_proj.in_features == 432 and not p.expert[0].cross and p.expert[1].cross
