@@ -1,0 +1,248 @@
+"""sim_eval.py: the closed-loop protocol, anchors (expert / random), worker invariance, schema, faults, videos, LIBERO."""
+import copy
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import data
+import sim_eval
+import tabletop
+
+HAVE_LIBERO = importlib.util.find_spec("libero") is not None
+libero = pytest.mark.skipif(not HAVE_LIBERO, reason="LIBERO not installed (pip install -r requirements-libero.txt)")
+
+
+def run(tmp_path, *flags, name="r.json"):
+    out = sim_eval.main([*flags, "--json", str(tmp_path / name), "--quiet"])
+    assert json.loads((tmp_path / name).read_text()) == json.loads(json.dumps(out))  # what was written
+    return out
+
+
+def episodes(out):
+    return [ep for s in out["suites"].values() for t in s["tasks"] for ep in t["results"]]
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    """A random-init tiny policy saved the way lfm.py saves one (config, weights, stats, processor)."""
+    import model
+    torch.manual_seed(0)
+    policy = model.XSVLA(model.XSVLAConfig.preset("tiny"))
+    stats = {data.STATE_KEY: {"mean": [0.0] * 8, "std": [0.1] * 8},
+             data.ACTION_KEY: {"mean": [0.0] * 7, "std": [0.5] * 7}}
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.ckpt"
+    policy.save_pretrained(path, stats=stats, train_config={"steps": 0, "note": "random init"})
+    return str(path)
+
+
+def test_expert_scores_high_and_results_validate(tmp_path):
+    out = run(tmp_path, "--policy", "expert", "--suite", "tabletop_all", "--episodes_per_task", "2", "--workers", "2")
+    assert list(out["suites"]) == list(tabletop.SUITES)
+    for name, s in out["suites"].items():
+        assert s["episodes"] == 20 and s["success"] >= 0.95, (name, s["success"], s["failures"])
+        assert s["steps_per_episode"] < tabletop.STEP_LIMITS[name]
+        assert len(s["tasks"]) == 10 and s["tasks"][3]["instruction"] == tabletop.SUITES[name][3].instruction
+    for ep in episodes(out):
+        assert ep["init_state"] == ep["episode"] % 50 and ep["reason"] in ("none", "wrong_object", "nothing_grasped",
+                                                                          "dropped", "other", "timeout")
+        assert ep["success"] == (ep["reason"] == "none")
+    assert out["config"]["eval"]["policy"] == "expert" and out["config"]["checkpoint"] is None
+    assert out["timing"]["steps"] == sum(ep["steps"] for ep in episodes(out)) and out["timing"]["sim_s"] > 0
+    sim_eval.validate_results(out)
+    for path, value in ((("suites", "tabletop_goal", "ci95"), [0.0, 0.5]),  # no longer brackets the success
+                        (("suites", "tabletop_long", "tasks", 0, "results", 1, "steps"), "12"),
+                        (("average",), 0.1), (("suites", "tabletop_object", "failures"), {"other": 5})):
+        bad = copy.deepcopy(out)
+        node = bad
+        for key in path[:-1]:
+            node = node[key]
+        node[path[-1]] = value
+        with pytest.raises(ValueError, match="^results"):
+            sim_eval.validate_results(bad)
+
+
+def test_random_policy_scores_near_zero(tmp_path):
+    out = run(tmp_path, "--policy", "random", "--suite", "tabletop_all", "--episodes_per_task", "1", "--workers", "2")
+    assert all(s["success"] <= 0.1 for s in out["suites"].values()), {k: s["success"] for k, s in out["suites"].items()}
+    assert out["average"] <= 0.05
+    for name, s in out["suites"].items():  # failures run to the suite's step limit and are all counted
+        failed = [ep for t in s["tasks"] for ep in t["results"] if not ep["success"]]
+        assert all(ep["steps"] == sim_eval.step_limit(name) for ep in failed)
+        assert sum(s["failures"].values()) == len(failed) and "sim_error" not in s["failures"]
+
+
+def test_model_policy_same_results_for_1_and_2_workers(tmp_path, tiny_ckpt):
+    flags = ["--ckpt", tiny_ckpt, "--suite", "tabletop_object", "--tasks", "0,7", "--episodes_per_task", "2",
+             "--max_steps", "20", "--threads", "1", "--seed", "3"]
+    one = run(tmp_path, *flags, "--workers", "1", name="w1.json")
+    two = run(tmp_path, *flags, "--workers", "2", name="w2.json")
+    assert one["suites"] == two["suites"]
+    eps = episodes(one)
+    assert [(e["episode"], e["init_state"]) for e in eps] == [(0, 3), (1, 4)] * 2
+    assert len({e["seed"] for e in eps}) == 4 and all(e["steps"] == 20 for e in eps)
+    ck = one["config"]["checkpoint"]
+    assert ck["train_config"]["note"] == "random init" and ck["model_config"]["chunk_size"] == 16
+
+
+def test_model_wrapper_batch_queue_and_clipping(tiny_ckpt, monkeypatch):
+    """Eval mode once, images (1, 2, 3, S, S) in [0, 1], normalised state, chunk executed n_action_steps at a time,
+    unnormalised and clipped, queue cleared on reset, same noise for the same episode seed."""
+    policy = sim_eval.load_checkpoint(tiny_ckpt, "cpu")
+    wrapper = sim_eval.ModelPolicy(policy, n_action_steps=5)
+    assert not policy.training
+    calls, real = [], policy.sample_actions
+
+    def spy(batch, noise=None, num_steps=None):
+        calls.append((batch, noise))
+        return real(batch, noise=noise, num_steps=num_steps) * 0 + torch.linspace(-3, 3, 7)  # normalised chunk
+    monkeypatch.setattr(policy, "sample_actions", spy)
+    env = tabletop.make_env("tabletop_spatial", 2)
+    obs, _ = env.reset(options={"init_state": 0})
+    wrapper.reset(env, seed=11)
+    acts = [wrapper.act(obs, env) for _ in range(12)]
+    assert len(calls) == 3  # ceil(12 / 5)
+    b = calls[0][0]
+    assert b["images"].shape == (1, 2, 3, 128, 128) and 0 <= b["images"].min() and b["images"].max() <= 1
+    assert torch.allclose(b["state"][0], torch.from_numpy(obs["state"]) / 0.1)
+    assert torch.equal(b["images"][0, 1], torch.from_numpy(obs["wrist_image"]).permute(2, 0, 1) / 255.0)
+    np.testing.assert_allclose(acts[0], np.clip(np.linspace(-3, 3, 7) * 0.5, -1, 1), atol=1e-6)
+    wrapper.reset(env, seed=11)
+    wrapper.act(obs, env)
+    assert len(calls) == 4 and torch.equal(calls[3][1], calls[0][1])  # queue cleared, noise reproducible
+
+
+def test_simulator_fault_is_recorded_and_the_rest_complete(tmp_path):
+    flags = ["--policy", "random", "--suite", "tabletop_spatial", "--tasks", "4", "--episodes_per_task", "3",
+             "--max_steps", "15"]
+    clean = episodes(run(tmp_path, *flags, name="clean.json"))
+    for kind, reason in (("", "sim_error"), (":nan", "nonfinite_state")):
+        eps = episodes(run(tmp_path, *flags, "--fault_episode", f"tabletop_spatial/4/1{kind}", name="f.json"))
+        assert eps[1]["reason"] == reason and not eps[1]["success"] and eps[1]["steps"] == (2 if not kind else 3)
+        assert ("injected" in eps[1]["error"]) if not kind else ("non-finite" in eps[1]["error"])
+        assert [eps[0], eps[2]] == [clean[0], clean[2]]  # the others run on, on a rebuilt env, unchanged
+
+    def broken_reset(self, seed=None, options=None):
+        raise RuntimeError("mujoco exploded")
+    original = tabletop.TabletopEnv.reset
+    tabletop.TabletopEnv.reset = lambda self, seed=None, options=None: (
+        broken_reset(self) if options["init_state"] == 2 else original(self, seed, options))
+    try:
+        eps = episodes(run(tmp_path, *flags, name="reset.json"))
+    finally:
+        tabletop.TabletopEnv.reset = original
+    assert eps[2]["reason"] == "sim_error" and "mujoco exploded" in eps[2]["error"] and eps[2]["steps"] == 0
+    assert eps[:2] == clean[:2]
+
+
+def test_videos_and_contact_sheet(tmp_path):
+    import av
+    out = run(tmp_path, "--policy", "expert", "--suite", "tabletop_goal", "--tasks", "8", "--episodes_per_task", "2",
+              "--video_dir", str(tmp_path / "vid"))
+    for ep in episodes(out):
+        with av.open(str(tmp_path / "vid" / "tabletop_goal" / f"task08_ep{ep['episode']:02d}.mp4")) as c:
+            frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+        assert len(frames) == ep["steps"] + sim_eval.EpisodeVideo.FPS  # every step + 1 s showing the outcome
+        assert frames[0].shape == (256 + sim_eval.EpisodeVideo.BAND, 512, 3)
+    from PIL import Image
+    sheet = Image.open(tmp_path / "vid" / "tabletop_goal_contact_sheet.png")
+    assert sheet.size[0] == 2 * 256 and sheet.size[1] > 100
+
+
+def test_wilson_interval_and_clear_errors(tmp_path):
+    assert sim_eval.wilson(10, 10) == (pytest.approx(0.7225, abs=1e-4), 1.0)
+    assert sim_eval.wilson(0, 10) == (0.0, pytest.approx(0.2775, abs=1e-4))
+    lo, hi = sim_eval.wilson(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    with pytest.raises(SystemExit, match="--suite 'tabletop_foo': unknown"):
+        sim_eval.main(["--suite", "tabletop_foo"])
+    with pytest.raises(SystemExit, match="lfm.py"):
+        sim_eval.main(["--ckpt", str(tmp_path / "missing.ckpt")])
+    (tmp_path / "bad.ckpt").mkdir()
+    (tmp_path / "bad.ckpt" / "config.json").write_text("{}")
+    with pytest.raises(SystemExit, match="cannot load as an XS-VLA checkpoint"):
+        sim_eval.load_checkpoint(str(tmp_path / "bad.ckpt"), "cpu")
+    with pytest.raises(SystemExit, match="tabletop_\\* suites only"):
+        sim_eval.main(["--policy", "expert", "--suite", "libero_goal"])
+    with pytest.raises(SystemExit, match="task ids must be in"):
+        sim_eval.main(["--policy", "random", "--suite", "tabletop_goal", "--tasks", "12"])
+    with pytest.raises(SystemExit, match="task ids must be in"):
+        sim_eval.main(["--policy", "random", "--suite", "tabletop_goal", "--tasks", "1,x"])
+
+
+def test_missing_libero_is_one_clear_message(monkeypatch):
+    import sys
+    monkeypatch.setitem(sys.modules, "libero", None)  # import fails as if not installed
+    monkeypatch.setitem(sys.modules, "libero.libero", None)
+    with pytest.raises(SystemExit, match="requirements-libero.txt"):
+        sim_eval.main(["--policy", "random", "--suite", "libero_spatial"])
+
+
+def test_quat2axisangle():
+    half = np.pi / 4  # 90 degrees about z
+    np.testing.assert_allclose(sim_eval.quat2axisangle([0, 0, np.sin(half), np.cos(half)]), [0, 0, np.pi / 2])
+    np.testing.assert_allclose(sim_eval.quat2axisangle([0, 0, 0, 1]), [0, 0, 0])
+    np.testing.assert_allclose(sim_eval.quat2axisangle([1, 0, 0, 0]), [np.pi, 0, 0])  # 180 about x
+
+
+@libero
+def test_libero_observation_mapping_and_orientation():
+    """Images = renderer output rotated 180 degrees = the upright camera view mirrored left-right (LeRobot LIBERO);
+    state = eef pos + axis-angle(eef quat) + gripper qpos; 50 fixed init states; reset reproducible."""
+    import mujoco
+    from robosuite.utils.transform_utils import quat2axisangle
+    env = sim_eval.LiberoEnv("libero_spatial", 0, image_size=128, settle_steps=0)
+    try:
+        assert len(env.init_states) == 50 and env.max_episode_steps == 220
+        obs, _ = env.reset(seed=0, options={"init_state": 7})
+        raw = env.raw
+        assert np.array_equal(obs["agentview_image"], raw["agentview_image"][::-1, ::-1])
+        assert np.array_equal(obs["wrist_image"], raw["robot0_eye_in_hand_image"][::-1, ::-1])
+        want = np.concatenate([raw["robot0_eef_pos"], quat2axisangle(raw["robot0_eef_quat"].copy()),
+                               raw["robot0_gripper_qpos"]])
+        np.testing.assert_allclose(obs["state"], want, rtol=1e-6, atol=1e-6)
+        sim = env.env.env.sim
+        renderer = mujoco.Renderer(sim.model._model, 128, 128)
+        renderer.update_scene(sim.data._data, camera="agentview")
+        upright = renderer.render().astype(np.float32)  # MuJoCo's own renderer: row 0 = top of the view
+        renderer.close()
+        diff = {name: np.abs(obs["agentview_image"] - img).mean() for name, img in
+                {"as_is": upright, "vflip": upright[::-1], "mirror": upright[:, ::-1], "rot180": upright[::-1, ::-1]}.items()}
+        assert min(diff, key=diff.get) == "mirror" and 2 * diff["mirror"] < min(diff["as_is"], diff["rot180"]), diff
+        again, _ = env.reset(seed=0, options={"init_state": 7})
+        np.testing.assert_allclose(again["state"], obs["state"], atol=1e-6)
+        obs2, r, done, trunc, info = env.step(np.zeros(7))
+        assert obs2["state"].shape == (8,) and info["success"] is False and env.failure_reason() == "timeout"
+    finally:
+        env.close()
+
+
+@libero
+def test_libero_smoke_rollout_every_suite(tmp_path, tiny_ckpt):
+    out = run(tmp_path, "--ckpt", tiny_ckpt, "--suite", "libero_all", "--tasks", "0", "--episodes_per_task", "1",
+              "--max_steps", "3", "--render_size", "128", "--workers", "2")
+    assert list(out["suites"]) == list(sim_eval.LIBERO_STEP_LIMITS)
+    for name, s in out["suites"].items():
+        ep = s["tasks"][0]["results"][0]
+        assert ep["steps"] == 3 and ep["reason"] == "timeout" and ep["error"] is None, (name, ep)
+        assert s["tasks"][0]["instruction"] == sim_eval.libero_task_names(name)[0]
+
+
+def test_torchrun_shards_episodes_and_gathers_the_same_results(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    flags = ["--policy", "random", "--suite", "tabletop_goal", "--tasks", "0,5", "--episodes_per_task", "3",
+             "--max_steps", "12", "--quiet"]
+    single = run(tmp_path, *flags, name="single.json")
+    repo = Path(sim_eval.__file__).resolve().parent
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(repo / "sim_eval.py"), *flags, "--json", str(tmp_path / "ddp.json")]
+    proc = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ddp = json.loads((tmp_path / "ddp.json").read_text())
+    assert ddp["config"]["world_size"] == 2 and ddp["suites"] == single["suites"]
