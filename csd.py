@@ -1,0 +1,883 @@
+"""Stage 1 of XS-VLA: Coarse-Grained Spatial Distillation (CSD) — teachers, labels, student, diagnostics.
+
+Implements Method §Stage 1, App. A.1 and App. B of the paper (SPEC.md "Stage 1" and "CSD evaluation"):
+1. a teacher gives the image-plane center (x, y) in [0, 1000] and a confidence c of the object to manipulate
+   next; annotations with c >= 0.5 are kept;
+2. the center is quantised to the 3x3 vocabulary: r = min(floor(3y/1001), 2), q = min(floor(3x/1001), 2);
+3. the student VLM (full model with its LM head) learns the label by teacher-forced cross-entropy on the label
+   tokens only, L_CSD = -1/L sum_j log p(s_j | I, l, s_<j), label smoothing 0.1; episodes split 80/20, every
+   5th training frame, capped sqrt inverse-frequency sampling, flip with left/right swap, photometric jitter;
+4. `--eval CKPT` scores a checkpoint on the held-out episodes (natural manifest: 500 frames, seed 42; balanced:
+   100 per class with >= 100 frames, seed 43) against the majority baseline and the untrained model.
+
+Teachers: `oracle` (default) reads the simulator's recorded annotation.target_center / target_visible (ground
+truth standing in for a VLM; `--teacher_noise p` replaces a fraction p of labels with a wrong one, as a real
+teacher errs: the paper's agreed with humans 72 % of the time); a hub id or folder runs Qwen3-VL.
+
+Presets: `--preset auto` (default) is `tiny` for `--vlm tiny` and `paper` otherwise. `paper` is App. A.1
+exactly (AdamW 1e-4 / 1e-2, batch 4, grad norm 10, 10,000 steps, checkpoint every 2,000, vision frozen,
+constant lr). `tiny` changes the budget for a CPU and says so at start: fewer steps, a bigger batch, lr 3e-4
+with 100 warmup steps and cosine decay (DESIGN.md "Known risk": 1e-3 collapsed); the vision tower is trained,
+not frozen, because a random-init tower has nothing to preserve; and half of the training samples carry App.
+B's eval prompt instead of the training prompt (`--eval_prompt_frac 0.5`), because a student with no language
+pretraining does not carry a label from one prompt to another (measured: 81 % on training frames with the
+training prompt, 48 % with the eval prompt). `tiny_1h` is the same with 12,000 steps.
+
+Choices where the paper is silent: the teacher prompt wording (its content is the paper's); JSON is enforced
+by the parser, not by constrained decoding; the teacher labels only the frames CSD uses (training frames at
+the stride, every held-out frame); the training prompt is "The robot needs to <instruction>. " + the paper's
+localisation prompt, after the image, in the model's chat template; the label tokens are " " + label with no
+end token (which is why the paper's student copies prompt text after its label); a flipped frame also swaps
+the words left/right in its instruction ("the cube left of the plate" would otherwise name another cube);
+`--image_only` asks "What does this image show?" and trains on the fixed answer "robot manipulation" (App.
+ablation: same images, no instruction, no position); the untrained model of `--eval` is the base `--vlm` (tiny:
+the same seeded random init); for `--vlm tiny` the tokenizer also learns the prompts and the dataset's
+instructions (model.load_vlm's extra_corpus; the checkpoint carries it); the natural / balanced manifests are
+drawn with numpy's default_rng(42 / 43) and saved to `--eval_out`, and reused when they exist there.
+
+    python csd.py                                   # oracle labels -> tiny student -> csd.ckpt/ (+ eval)
+    python csd.py --eval csd.ckpt                   # App. B diagnostics -> runs/csd_eval/
+    python csd.py --preset tiny_1h                  # the longer CPU budget (about 50 CPU-minutes)
+    python csd.py --dataset HuggingFaceVLA/libero --max_episodes 100 --teacher Qwen/Qwen3-VL-4B-Instruct \\
+        --vlm HuggingFaceTB/SmolVLM2-256M-Video-Instruct  # paper scale
+    torchrun --nproc_per_node 8 csd.py --vlm HuggingFaceTB/SmolVLM2-256M-Video-Instruct ...
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import re
+import shutil
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+import data
+
+LABELS = ("top left", "top center", "top right", "middle left", "center", "middle right",
+          "bottom left", "bottom center", "bottom right")  # row-major: rows top/middle/bottom, cols left/center/right
+_FLIP = {"top left": "top right", "middle left": "middle right", "bottom left": "bottom right"}
+FLIP = {**_FLIP, **{v: k for k, v in _FLIP.items()}, "top center": "top center", "center": "center",
+        "bottom center": "bottom center"}
+TRAIN_PROMPT = ("Identify the physical object that the instruction asks the robot to manipulate. "
+                "Return exactly one coarse position label from the predefined 3x3 spatial vocabulary.")
+EVAL_PROMPT = ("Look carefully at this image. The robot needs to {instruction}. Identify the physical object that "
+               "the instruction asks the robot to manipulate, not the robot arm, gripper, or destination container. "
+               "Return exactly one coarse position label from this list: 'top left', 'top center', 'top right', "
+               "'middle left', 'center', 'middle right', 'bottom left', 'bottom center', 'bottom right'. "
+               "Return only the label and no other text.")
+IMAGE_ONLY_PROMPT, IMAGE_ONLY_TARGET = "What does this image show?", "robot manipulation"
+TEACHER_PROMPT = (
+    'The robot has been told: "{instruction}". Find the physical object that the robot should manipulate next. '
+    "Ignore the robot arm, the gripper and the destination container (plate, basket, bowl, drawer) unless one of "
+    "them is itself the object to manipulate. If the instruction has several operations in sequence, choose the "
+    "object of the earliest unfinished operation that is visible in this image. Answer with JSON only, exactly "
+    '{{"x": <int 0-1000>, "y": <int 0-1000>, "confidence": <float 0-1>}}, where x, y are the center of that '
+    "object in this image normalised to [0, 1000] (x to the right, y downwards) and confidence is how sure you are.")
+
+
+# ----------------------------------------------------------------------------- labels
+def quantize(x: float, y: float) -> str:
+    """Center (x, y) in [0, 1000] -> one of LABELS: r = min(floor(3y/1001), 2), q = min(floor(3x/1001), 2)."""
+    r, q = min(math.floor(3 * y / 1001), 2), min(math.floor(3 * x / 1001), 2)
+    if r < 0 or q < 0:
+        raise ValueError(f"quantize: center ({x}, {y}) is outside [0, 1000]")
+    return LABELS[3 * r + q]
+
+
+def flip_label(label: str) -> str:
+    """The label of the horizontally mirrored image: left <-> right, the center column unchanged."""
+    if label not in FLIP:
+        raise ValueError(f"flip_label: '{label}' is not one of {LABELS}")
+    return FLIP[label]
+
+
+def parse_label(text: str) -> str | None:
+    """Leading-label parser (App. B): the label the normalised generation begins with, else None."""
+    t = re.sub(r"\s+", " ", text.strip().lower()).lstrip(" \"'`*:.-")
+    return next((lab for lab in sorted(LABELS, key=len, reverse=True) if t.startswith(lab)), None)  # longest first
+
+
+def _number(v) -> float | None:
+    if isinstance(v, bool) or v is None:
+        return None
+    try:
+        f = float(v.strip().rstrip("%")) if isinstance(v, str) else float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+def parse_teacher_output(text: str, reasons: Counter | None = None) -> dict | None:
+    """Teacher text -> {"x", "y", "confidence"} or None (the reason is counted in `reasons`).
+
+    Tolerant of form (code fences, prose around the JSON, numbers as strings, Qwen's "point_2d": [x, y]),
+    strict about meaning: x, y finite in [0, 1000], confidence finite in [0, 1]."""
+    def reject(why: str):
+        if reasons is not None:
+            reasons[why] += 1
+        return None
+
+    objs = []
+    for m in re.finditer(r"\{[^{}]*\}", text or ""):
+        try:
+            o = json.loads(m.group(0), parse_constant=lambda c: None)  # NaN / Infinity -> None -> rejected
+        except json.JSONDecodeError:
+            continue
+        if isinstance(o, dict):
+            objs.append(o)
+    if not objs:
+        return reject("no_json")
+    o = next((d for d in objs if ("x" in d and "y" in d) or "point_2d" in d), objs[0])
+    if "point_2d" in o and "x" not in o and isinstance(o["point_2d"], (list, tuple)) and len(o["point_2d"]) == 2:
+        o = {**o, "x": o["point_2d"][0], "y": o["point_2d"][1]}
+    if not all(k in o for k in ("x", "y", "confidence")):
+        return reject("missing_key")
+    x, y, c = (_number(o[k]) for k in ("x", "y", "confidence"))
+    if x is None or y is None or c is None:
+        return reject("not_a_number")
+    if not (0 <= x <= 1000 and 0 <= y <= 1000):
+        return reject("xy_out_of_range")
+    if not 0 <= c <= 1:
+        return reject("confidence_out_of_range")
+    return {"x": x, "y": y, "confidence": c}
+
+
+def cell_center(label: str) -> tuple[float, float]:
+    """(x, y) in [0, 1000] at the middle of a label's grid cell (quantize(*cell_center(s)) == s)."""
+    k = LABELS.index(label)
+    return (k % 3 + 0.5) * 1001 / 3, (k // 3 + 0.5) * 1001 / 3
+
+
+# ----------------------------------------------------------------------------- teachers
+class OracleTeacher:
+    """Ground truth from the simulator: the recorded target center; confidence 1 if visible, else 0.
+
+    noise p: a fraction p of the frames (seeded) get a uniformly drawn wrong label, centered in its cell."""
+
+    def __init__(self, noise: float = 0.0, seed: int = 0):
+        if not 0.0 <= noise <= 1.0:
+            raise ValueError(f"--teacher_noise must be in [0, 1], got {noise}")
+        self.noise, self.seed = noise, seed
+        self.name = "oracle" if noise == 0 else f"oracle-noise{noise:g}-seed{seed}"
+
+    def annotate(self, ds: data.LeRobotDataset, indices: np.ndarray, image_key: str = "") -> list[dict]:
+        for k in (data.TARGET_CENTER_KEY, data.TARGET_VISIBLE_KEY):
+            if k not in ds.features:
+                raise SystemExit(f"--teacher oracle: dataset {ds.root} has no '{k}' (recorded tabletop datasets "
+                                 f"have it); use a VLM teacher, e.g. --teacher Qwen/Qwen3-VL-4B-Instruct")
+        xy = ds.column(data.TARGET_CENTER_KEY).reshape(len(ds), 2)[indices].astype(np.float64)
+        vis = ds.column(data.TARGET_VISIBLE_KEY).reshape(len(ds))[indices].astype(bool)
+        xy = np.clip(xy, 0, 1000)
+        rng = np.random.default_rng(self.seed)
+        corrupt = rng.random(len(indices)) < self.noise
+        shift = rng.integers(1, 9, len(indices))  # a different label, uniformly
+        rows = []
+        for j in range(len(indices)):
+            x, y = xy[j]
+            if corrupt[j]:
+                x, y = cell_center(LABELS[(LABELS.index(quantize(x, y)) + shift[j]) % 9])
+            rows.append({"x": float(x), "y": float(y), "confidence": 1.0 if vis[j] else 0.0})
+        return rows
+
+
+class QwenTeacher:
+    """Qwen3-VL on the unmodified frame + instruction: greedy, fixed seed, JSON answer (Method §Stage 1)."""
+
+    def __init__(self, model, processor, name: str, batch_size: int = 8, max_new_tokens: int = 48, seed: int = 0):
+        self.model, self.processor, self.name = model.eval(), processor, name
+        self.batch_size, self.max_new_tokens, self.seed = batch_size, max_new_tokens, seed
+        self.reasons: Counter = Counter()
+
+    def prompt(self, instruction: str) -> str:
+        msg = [{"role": "user", "content": [{"type": "image"},
+                                            {"type": "text", "text": TEACHER_PROMPT.format(instruction=instruction)}]}]
+        return self.processor.apply_chat_template(msg, add_generation_prompt=True, tokenize=False)
+
+    @torch.no_grad()
+    def generate(self, images: list[np.ndarray], instructions: list[str]) -> list[str]:
+        torch.manual_seed(self.seed)
+        self.processor.tokenizer.padding_side = "left"
+        dev = next(self.model.parameters()).device
+        inputs = self.processor(text=[self.prompt(t) for t in instructions], images=list(images),
+                                return_tensors="pt", padding=True).to(dev)
+        out = self.model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=False)
+        return self.processor.batch_decode(out[:, inputs["input_ids"].shape[1]:], skip_special_tokens=True)
+
+    def annotate(self, ds: data.LeRobotDataset, indices: np.ndarray, image_key: str) -> list[dict]:
+        tasks, rows = ds.column("task_index"), []
+        for s in tqdm(range(0, len(indices), self.batch_size), desc=f"teacher {self.name}", unit="batch"):
+            idx = indices[s:s + self.batch_size]
+            texts = self.generate([ds.image(image_key, int(i)) for i in idx], [ds.tasks[int(tasks[i])] for i in idx])
+            for t in texts:
+                p = parse_teacher_output(t, self.reasons)
+                rows.append(p or {"x": float("nan"), "y": float("nan"), "confidence": float("nan")})
+        return rows
+
+
+def _qwen_processor(path: str, processor_cls):
+    """AutoProcessor; without torchvision (transformers 5.27 needs it for Qwen's video processor), the same
+    processor built from the checkpoint's tokenizer + image processor, with no video processor."""
+    from transformers import AutoImageProcessor, AutoProcessor, AutoTokenizer
+    try:
+        return AutoProcessor.from_pretrained(path)
+    except (AttributeError, TypeError, ValueError, ImportError) as e:
+        print(f"teacher processor: AutoProcessor failed ({type(e).__name__}); building it from the tokenizer and "
+              f"image processor with no video processor (install torchvision for the stock path)")
+        tok = AutoTokenizer.from_pretrained(path)
+        ip = AutoImageProcessor.from_pretrained(path)
+        tpl = Path(path, "chat_template.jinja")
+        return processor_cls(image_processor=ip, tokenizer=tok, video_processor=None,
+                             chat_template=tpl.read_text() if tpl.exists() else tok.chat_template)
+
+
+def image_only_qwen_processor_cls():
+    """Qwen3VLProcessor that accepts video_processor=None (images only; its type check needs torchvision)."""
+    from transformers import Qwen3VLProcessor
+
+    class ImageOnlyQwen3VLProcessor(Qwen3VLProcessor):
+        def check_argument_for_proper_class(self, argument_name, argument):
+            if argument_name == "video_processor" and argument is None:
+                return None
+            return super().check_argument_for_proper_class(argument_name, argument)
+    return ImageOnlyQwen3VLProcessor
+
+
+def load_qwen_teacher(name_or_path: str, device: torch.device, batch_size: int = 8, seed: int = 0) -> QwenTeacher:
+    from transformers import Qwen3VLForConditionalGeneration
+    dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    try:
+        model = Qwen3VLForConditionalGeneration.from_pretrained(name_or_path, dtype=dtype).to(device)
+    except OSError as e:
+        raise SystemExit(f"--teacher {name_or_path}: not a Qwen3-VL checkpoint folder or reachable hub id "
+                         f"({str(e).splitlines()[0][:200]})") from None
+    proc = _qwen_processor(name_or_path, image_only_qwen_processor_cls())
+    return QwenTeacher(model, proc, Path(name_or_path).name, batch_size=batch_size, seed=seed)
+
+
+def label_frames(ds, teacher, indices: np.ndarray, store: data.LabelStore, image_key: str,
+                 min_confidence: float = 0.5, flush_every: int = 2000) -> data.LabelStore:
+    """Annotate the frames not yet in the store (a re-run with the same teacher reuses it); accept c >= 0.5."""
+    ep, fr = ds.column("episode_index"), ds.column("frame_index")
+    todo = np.array([i for i in indices if (ep[i], fr[i]) not in store], dtype=np.int64)
+    if len(todo) == 0:
+        print(f"labels: reusing {store.path} ({len(store)} frames, teacher {teacher.name})")
+        return store
+    reasons: Counter = Counter()
+    for s in range(0, len(todo), flush_every):
+        chunk = todo[s:s + flush_every]
+        rows = teacher.annotate(ds, chunk, image_key)
+        for i, r in zip(chunk, rows):
+            ok = math.isfinite(r["confidence"]) and r["confidence"] >= min_confidence
+            if math.isfinite(r["confidence"]) and not ok:
+                reasons["low_confidence"] += 1
+            store.put(ep[i], fr[i], r["x"], r["y"], r["confidence"], quantize(r["x"], r["y"]) if ok else None,
+                      teacher.name)
+        store.save()
+    reasons.update(getattr(teacher, "reasons", {}))
+    n_acc = sum(1 for i in todo if store.get(ep[i], fr[i])["label"] is not None)
+    print(f"labels: {teacher.name} annotated {len(todo)} frames, accepted {n_acc}, rejected "
+          f"{len(todo) - n_acc} {dict(reasons)} -> {store.path}")
+    return store
+
+
+# ----------------------------------------------------------------------------- config
+@dataclass
+class CSDConfig:
+    preset: str = "auto"  # auto (tiny for --vlm tiny, else paper) | tiny | tiny_1h | paper
+    vlm: str = "tiny"  # student: "tiny" or a SmolVLM hub id / folder
+    dataset: str = data.DEFAULT_DATASET  # LeRobot dataset folder or hub id (the default is recorded if missing)
+    image_key: str = data.LIBERO_IMAGE_KEYS[0]  # the camera the teacher and student see (agentview)
+    teacher: str = "oracle"  # oracle | a Qwen3-VL hub id or folder
+    teacher_noise: float = 0.0  # oracle only: fraction of labels replaced by a wrong one
+    teacher_batch: int = 8  # teacher generation batch
+    labels: str = ""  # label store path ("" = <dataset>/annotations/<teacher>.parquet)
+    min_confidence: float = 0.5  # accept an annotation iff c >= this (paper 0.5)
+    max_episodes: int = 0  # use the first N episodes (0 = all; the paper labels 100 LIBERO episodes)
+    holdout_frac: float = 0.2  # last 20 % of the episodes held out (paper: 0-79 / 80-99)
+    frame_stride: int = 5  # every 5th frame of the training episodes
+    weight_cap: float = 10.0  # cap of the sqrt inverse-frequency weight
+    flip_prob: float = 0.5  # horizontal flip with label swap
+    jitter: bool = True  # photometric jitter (brightness, contrast, saturation, hue, sharpness)
+    image_only: bool = False  # the "image-only pretrain" ablation (no instruction, no position labels)
+    eval_prompt_frac: float = 0.0  # share of training samples that get App. B's eval prompt instead (paper 0)
+    label_smoothing: float = 0.1  # on the label-token cross-entropy
+    lr: float = 1e-4  # AdamW learning rate
+    weight_decay: float = 1e-2  # AdamW weight decay
+    batch_size: int = 4  # per process
+    grad_clip: float = 10.0  # max grad norm
+    steps: int = 10_000  # optimisation steps
+    warmup_steps: int = 0  # linear warmup
+    schedule: str = "constant"  # constant | cosine (to 10 % of lr) after warmup
+    freeze_vision: bool = True  # freeze the vision encoder (paper); the tiny presets train it
+    image_size: int = 0  # student image size (0 = the model's own)
+    save_every: int = 2000  # checkpoint interval (steps)
+    log_every: int = 25  # metrics.jsonl interval (steps)
+    out: str = "csd.ckpt"  # output checkpoint folder (Hugging Face layout)
+    resume: bool = False  # continue from --out's training state
+    smoke: float = 0.0  # > 0: stop training after this many seconds (and save)
+    seed: int = 0  # sampling, augmentation and init seed
+    device: str = "auto"  # auto | cpu | cuda
+    eval: str = ""  # evaluate this checkpoint instead of training
+    eval_after: bool = True  # run the natural-manifest diagnostics after training
+    eval_out: str = "runs/csd_eval"  # diagnostics folder (manifests are saved here and reused)
+    eval_prompt: str = "paper"  # paper (App. B eval prompt) | train (the training prompt)
+    eval_batch: int = 8  # generation batch (paper 8)
+    eval_max_new_tokens: int = 16  # greedy new tokens (paper 16)
+    natural_size: int = 500  # natural manifest size (paper 500)
+    natural_seed: int = 42  # natural manifest seed (paper 42)
+    balanced_per_class: int = 100  # balanced manifest frames per class (paper 100)
+    balanced_seed: int = 43  # balanced manifest seed (paper 43)
+    compare: str = ""  # eval: the model B of the paired comparison ("" = the untrained --vlm)
+
+    def __post_init__(self):
+        if self.preset not in PRESETS and self.preset != "auto":
+            raise ValueError(f"--preset {self.preset}: expected auto or one of {', '.join(PRESETS)}")
+        if self.schedule not in ("constant", "cosine"):
+            raise ValueError(f"--schedule {self.schedule}: expected constant or cosine")
+        if self.eval_prompt not in ("paper", "train"):
+            raise ValueError(f"--eval_prompt {self.eval_prompt}: expected paper or train")
+        for k in ("steps", "batch_size", "frame_stride", "save_every", "log_every", "eval_batch"):
+            if getattr(self, k) < 1:
+                raise ValueError(f"--{k} must be >= 1, got {getattr(self, k)}")
+        for k in ("flip_prob", "eval_prompt_frac", "teacher_noise"):
+            if not 0 <= getattr(self, k) <= 1:
+                raise ValueError(f"--{k} must be in [0, 1], got {getattr(self, k)}")
+
+
+PRESETS = {
+    "paper": {},  # App. A.1 as written
+    "tiny": {"steps": 3000, "batch_size": 16, "lr": 3e-4, "warmup_steps": 100, "schedule": "cosine",
+             "freeze_vision": False, "save_every": 1000, "eval_prompt_frac": 0.5},
+    "tiny_1h": {"steps": 12000, "batch_size": 16, "lr": 3e-4, "warmup_steps": 100, "schedule": "cosine",
+                "freeze_vision": False, "save_every": 2000, "eval_prompt_frac": 0.5},
+}
+
+
+def parse_config(argv=None) -> tuple[CSDConfig, dict]:
+    """Flat flags from CSDConfig's fields; the preset fills the fields not given on the command line."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for f in dataclasses.fields(CSDConfig):
+        kw = {"type": (lambda s: s.lower() in ("1", "true", "yes")) if f.type in (bool, "bool") else type(f.default)}
+        p.add_argument(f"--{f.name}", default=argparse.SUPPRESS, help=f"(default {f.default!r})", **kw)
+    given = vars(p.parse_args(argv))
+    preset = given.get("preset", "auto")
+    if preset == "auto":
+        preset = "tiny" if given.get("vlm", "tiny") == "tiny" else "paper"
+    if preset not in PRESETS:
+        raise SystemExit(f"--preset {preset}: expected auto or one of {', '.join(PRESETS)}")
+    changed = {k: v for k, v in PRESETS[preset].items() if k not in given and v != getattr(CSDConfig, k)}
+    if changed and os.environ.get("RANK", "0") == "0":
+        paper = CSDConfig()
+        print(f"preset {preset}: changes the paper's " + ", ".join(f"{k} {getattr(paper, k)} -> {v}" for k, v in changed.items())
+              + (" (a random-init vision tower has nothing to preserve: it is trained)" if "freeze_vision" in changed else ""))
+    try:
+        return CSDConfig(**{**changed, **given, "preset": preset}), given
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
+
+
+# ----------------------------------------------------------------------------- frames and labels
+def select_episodes(ds, cfg: CSDConfig) -> tuple[list[int], list[int]]:
+    """Episode positions for training / held out: a fixed split of the first max_episodes (0 = all)."""
+    n = ds.num_episodes if cfg.max_episodes <= 0 else min(cfg.max_episodes, ds.num_episodes)
+    return data.split_episodes(n, cfg.holdout_frac)
+
+
+def frame_indices(ds, episodes: list[int], stride: int = 1) -> np.ndarray:
+    """Dataset indices of the frames of `episodes` whose frame_index % stride == 0."""
+    fr = ds.column("frame_index")
+    idx = [np.arange(ds.episodes[e]["from_index"], ds.episodes[e]["to_index"]) for e in episodes]
+    idx = np.concatenate(idx) if idx else np.zeros(0, np.int64)
+    return idx[fr[idx] % stride == 0]
+
+
+def make_teacher(cfg: CSDConfig, device):
+    if cfg.teacher == "oracle":
+        return OracleTeacher(cfg.teacher_noise, cfg.seed)
+    if cfg.teacher_noise:
+        raise SystemExit("--teacher_noise corrupts the oracle only (a VLM teacher errs on its own)")
+    return load_qwen_teacher(cfg.teacher, device, cfg.teacher_batch, cfg.seed)
+
+
+def labeled(ds, store: data.LabelStore, indices: np.ndarray) -> list[tuple[int, str]]:
+    """(dataset index, label) for the accepted annotations among indices."""
+    ep, fr = ds.column("episode_index"), ds.column("frame_index")
+    out = []
+    for i in indices:
+        r = store.get(ep[i], fr[i])
+        if r is not None and r["label"] is not None:
+            out.append((int(i), r["label"]))
+    return out
+
+
+def prepare_labels(cfg: CSDConfig, ds, device) -> tuple[data.LabelStore, list, list]:
+    """Label the frames CSD uses (training frames at the stride, all held-out frames) and split them."""
+    train_eps, held_eps = select_episodes(ds, cfg)
+    tr, he = frame_indices(ds, train_eps, cfg.frame_stride), frame_indices(ds, held_eps, 1)
+    teacher = make_teacher(cfg, device) if cfg.teacher == "oracle" else None
+    name = teacher.name if teacher else Path(cfg.teacher).name
+    store = data.LabelStore(cfg.labels or data.LabelStore.default_path(ds.root, name)).load()
+    ep, fr = ds.column("episode_index"), ds.column("frame_index")
+    need = np.concatenate([tr, he])
+    if any((ep[i], fr[i]) not in store for i in need):
+        teacher = teacher or make_teacher(cfg, device)
+        store = label_frames(ds, teacher, need, store, cfg.image_key, cfg.min_confidence)
+    else:
+        print(f"labels: reusing {store.path} ({len(store)} frames, teacher {name})")
+    return store, labeled(ds, store, tr), labeled(ds, store, he)
+
+
+def sampling_weights(labels: list[str]) -> np.ndarray:
+    """Capped square-root inverse frequency per sample: w = min(sqrt(n_max / n_class), 10) (App. A.1)."""
+    return data.class_sampling_weights(labels)
+
+
+def flip_instruction(text: str) -> str:
+    """The instruction for the mirrored image: the words left and right swapped ("the cube left of the plate")."""
+    return re.sub(r"\b(left|right)\b", lambda m: {"left": "right", "right": "left"}[m.group(1)], text)
+
+
+def augment(img: np.ndarray, label: str, instruction: str, rng: np.random.Generator, flip_prob: float, jitter: bool):
+    """Flip with p (label and instruction mirrored), then photometric jitter; no other geometric transform."""
+    if rng.random() < flip_prob:
+        img, label, instruction = data.hflip(img), flip_label(label), flip_instruction(instruction)
+    if jitter:
+        img = data.photometric_jitter(img, rng)
+    return img, label, instruction
+
+
+# ----------------------------------------------------------------------------- student batches and loss
+def student_prompt(instruction: str, mode: str) -> str:
+    """train: image + instruction + the paper's localisation prompt; paper: App. B's eval prompt; image_only."""
+    if mode == "image_only":
+        return IMAGE_ONLY_PROMPT
+    if mode == "paper":
+        return EVAL_PROMPT.format(instruction=instruction.rstrip(". "))
+    return f"The robot needs to {instruction.rstrip('. ')}. {TRAIN_PROMPT}"
+
+
+def chat_text(processor, prompt: str) -> str:
+    """The user turn (one image, then the prompt) and the assistant opening, in the model's chat template."""
+    tok = processor.tokenizer
+    tpl = getattr(processor, "chat_template", None) or tok.chat_template
+    msg = [{"role": "user", "content": [{"type": "image"}, {"type": "text", "text": prompt}]}]
+    return tok.apply_chat_template(msg, chat_template=tpl, add_generation_prompt=True, tokenize=False)
+
+
+def encode(processor, images: list[np.ndarray], prompts: list[str], padding_side: str = "left") -> dict:
+    processor.tokenizer.padding_side = padding_side
+    return dict(processor(text=[chat_text(processor, p) for p in prompts], images=[[im] for im in images],
+                          return_tensors="pt", padding=True))
+
+
+def make_train_batch(processor, images, prompts, targets) -> dict:
+    """Prompt tokens then " " + target tokens, right-padded; labels = -100 except on the target tokens.
+
+    input_ids / attention_mask / labels: (B, T); pixel_values: (B, 1, 3, S, S)."""
+    enc = encode(processor, images, prompts, "right")
+    tok = processor.tokenizer
+    seqs, labs = [], []
+    for ids, m, t in zip(enc["input_ids"], enc["attention_mask"], targets):
+        prefix = ids[m.bool()].tolist()
+        tgt = tok(" " + t, add_special_tokens=False)["input_ids"]
+        seqs.append(prefix + tgt)
+        labs.append([-100] * len(prefix) + tgt)
+    T, pad = max(map(len, seqs)), tok.pad_token_id if tok.pad_token_id is not None else 0
+    batch = {k: v for k, v in enc.items() if k not in ("input_ids", "attention_mask")}
+    batch["input_ids"] = torch.tensor([s + [pad] * (T - len(s)) for s in seqs])
+    batch["attention_mask"] = torch.tensor([[1] * len(s) + [0] * (T - len(s)) for s in seqs])
+    batch["labels"] = torch.tensor([s + [-100] * (T - len(s)) for s in labs])
+    return batch
+
+
+def csd_loss(logits: torch.Tensor, labels: torch.Tensor, label_smoothing: float = 0.1) -> torch.Tensor:
+    """L_CSD: per sample the mean over its L label tokens of the smoothed CE of p(s_j | I, l, s_<j), then
+    the batch mean. logits (B, T, V) predict token t+1 at t; labels (B, T), -100 outside the label."""
+    tgt = labels[:, 1:]  # (B, T-1)
+    mask = tgt != -100
+    ce = F.cross_entropy(logits[:, :-1].float().transpose(1, 2), tgt.clamp(min=0), reduction="none",
+                         label_smoothing=label_smoothing)  # (B, T-1)
+    per_sample = (ce * mask).sum(1) / mask.sum(1).clamp(min=1)
+    return per_sample.mean()
+
+
+# ----------------------------------------------------------------------------- training
+def lr_at(step: int, cfg: CSDConfig) -> float:
+    """Linear warmup to cfg.lr, then constant or cosine to 10 % of it at cfg.steps."""
+    if step < cfg.warmup_steps:
+        return cfg.lr * (step + 1) / cfg.warmup_steps
+    if cfg.schedule == "constant":
+        return cfg.lr
+    t = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
+    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(t, 1.0))))
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device is available")
+    return torch.device(name)
+
+
+def setup_distributed(device_name: str) -> tuple[int, int, torch.device]:
+    """(rank, world_size, device); under torchrun, one process group (nccl on GPU, gloo on CPU)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    device = resolve_device(device_name)
+    if world > 1:
+        import torch.distributed as dist
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if device.type == "cuda":
+            torch.cuda.set_device(local)
+            device = torch.device("cuda", local)
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        return dist.get_rank(), world, device
+    return 0, 1, device
+
+
+def load_student(name: str, image_size: int, seed: int, corpus=()):
+    """(vlm, processor) from model.load_vlm: "tiny" (seeded random init; its tokenizer also learns `corpus`, the
+    prompts and instructions, so they cost fewer tokens), a hub id or a CSD checkpoint (its own tokenizer)."""
+    import model
+    torch.manual_seed(seed)
+    try:
+        vlm, proc = model.load_vlm(name, image_size or None, extra_corpus=tuple(corpus)) if name == "tiny" else \
+            model.load_vlm(name, image_size or None)
+        proc.image_processor.do_image_splitting = False  # one image at the model's size (SmolVLA feeds it so)
+        return vlm, proc
+    except OSError as e:
+        raise SystemExit(f"--vlm {name}: not a SmolVLM folder or reachable hub id ({str(e).splitlines()[0][:200]})")
+
+
+def tiny_corpus(ds) -> list[str]:
+    return [TRAIN_PROMPT, EVAL_PROMPT, IMAGE_ONLY_PROMPT, IMAGE_ONLY_TARGET, *ds.tasks]
+
+
+def set_trainable(vlm, freeze_vision: bool) -> tuple[int, int]:
+    """Freeze the vision encoder (paper) or not; returns (trainable, frozen) parameter counts."""
+    vision = vlm.model.vision_model
+    for p in vision.parameters():
+        p.requires_grad_(not freeze_vision)
+    n_train = sum(p.numel() for p in vlm.parameters() if p.requires_grad)
+    return n_train, sum(p.numel() for p in vlm.parameters()) - n_train
+
+
+def save_checkpoint(vlm, processor, out: Path, cfg: CSDConfig, step: int, optimizer=None, log_path=None):
+    """csd.ckpt/: save_pretrained of the VLM and the processor (Hugging Face layout), csd_config.json,
+    metrics.jsonl and training_state.pt (optimizer + step, for --resume); written to a temporary folder, then renamed over the old one."""
+    out = Path(out)
+    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    vlm.save_pretrained(tmp)
+    processor.save_pretrained(tmp)
+    (tmp / "csd_config.json").write_text(json.dumps({**dataclasses.asdict(cfg), "step": step}, indent=2))
+    if optimizer is not None:
+        torch.save({"step": step, "optimizer": optimizer.state_dict()}, tmp / "training_state.pt")
+    if log_path is not None and Path(log_path).exists():
+        shutil.copy2(log_path, tmp / "metrics.jsonl")
+    old = out.with_name(f"{out.name}.old-{os.getpid()}")
+    if out.exists():
+        out.rename(old)
+    tmp.rename(out)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def train_batch(ds, items, weights, processor, cfg: CSDConfig, step: int, rank: int) -> dict:
+    """One batch, a pure function of (seed, rank, step): sampling and augmentation replay exactly on --resume."""
+    g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + rank * 7919 + step)
+    rng = np.random.default_rng([cfg.seed, rank, step])
+    pick = torch.multinomial(weights, cfg.batch_size, replacement=True, generator=g).tolist()
+    tasks = ds.column("task_index")
+    images, prompts, targets = [], [], []
+    for j in pick:
+        i, label = items[j]
+        img, label, instr = augment(ds.image(cfg.image_key, i), label, ds.tasks[int(tasks[i])], rng, cfg.flip_prob,
+                                    cfg.jitter)
+        images.append(img)
+        mode = "paper" if rng.random() < cfg.eval_prompt_frac else "train"
+        prompts.append(student_prompt(instr, "image_only" if cfg.image_only else mode))
+        targets.append(IMAGE_ONLY_TARGET if cfg.image_only else label)
+    return make_train_batch(processor, images, prompts, targets)
+
+
+def labels_on_all_ranks(cfg: CSDConfig, ds, device, rank: int, world: int) -> tuple[list, list]:
+    """Rank 0 labels (and records the embedded dataset if needed); the others then read the store it wrote."""
+    items = held = None
+    if rank == 0:
+        _, items, held = prepare_labels(cfg, ds, device)
+    if world > 1:
+        torch.distributed.barrier()
+        if rank > 0:
+            _, items, held = prepare_labels(cfg, ds, device)
+    if not items:
+        raise SystemExit(f"--dataset {cfg.dataset}: no accepted labels in the training episodes")
+    return items, held
+
+
+def build_student(cfg: CSDConfig, ds, device, resume: bool):
+    """-> vlm, processor, trainable params, AdamW (state restored on --resume), start step."""
+    out = Path(cfg.out)
+    vlm, processor = load_student(str(out) if resume else cfg.vlm, cfg.image_size, cfg.seed, tiny_corpus(ds))
+    vlm.to(device).train()
+    n_train, n_frozen = set_trainable(vlm, cfg.freeze_vision)
+    if cfg.freeze_vision:
+        vlm.model.vision_model.eval()  # frozen parts stay in eval mode
+    params = [p for p in vlm.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    start = 0
+    if resume:
+        st = torch.load(out / "training_state.pt", map_location=device, weights_only=True)
+        opt.load_state_dict(st["optimizer"])
+        start = int(st["step"])
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(f"student {cfg.vlm}: {n_train / 1e6:.2f}M trainable, {n_frozen / 1e6:.2f}M frozen parameters"
+              + (f"; resuming at step {start}" if resume else ""))
+    return vlm, processor, params, opt, start
+
+
+def open_log(out: Path, resume: bool, start: int) -> Path:
+    """The live metrics.jsonl beside --out (copied into each checkpoint); on --resume, cut to <= start."""
+    log_path = out.with_name(out.name + ".metrics.jsonl")
+    src = log_path if log_path.exists() else out / "metrics.jsonl"
+    lines = src.read_text().splitlines() if resume and src.exists() else []
+    log_path.write_text("".join(l + "\n" for l in lines if json.loads(l)["step"] <= start))
+    return log_path
+
+
+def train(cfg: CSDConfig) -> Path:
+    rank, world, device = setup_distributed(cfg.device)
+    if cfg.dataset == data.DEFAULT_DATASET and rank == 0:
+        data.ensure_embedded_dataset(cfg.dataset)
+    if world > 1:
+        torch.distributed.barrier()
+    ds = data.LeRobotDataset(cfg.dataset, required_features=[cfg.image_key])
+    items, held = labels_on_all_ranks(cfg, ds, device, rank, world)
+    out = Path(cfg.out)
+    resume = cfg.resume and (out / "training_state.pt").exists()
+    if cfg.resume and not resume:
+        raise SystemExit(f"--resume: {out}/training_state.pt not found (train without --resume first)")
+    vlm, processor, params, opt, start = build_student(cfg, ds, device, resume)
+    net = vlm if world == 1 else torch.nn.parallel.DistributedDataParallel(
+        vlm, device_ids=[device.index] if device.type == "cuda" else None)
+    labels = [lab for _, lab in items]
+    weights = torch.as_tensor(sampling_weights(labels), dtype=torch.float64)
+    if rank == 0:
+        print(f"csd: {len(items)} training frames {dict(Counter(labels))}, {len(held)} held-out; "
+              f"{world} process(es) on {device}")
+    log_path = open_log(out, resume, start) if rank == 0 else None
+    amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
+    t0, c0, step = time.time(), time.process_time(), start
+    bar = tqdm(range(start, cfg.steps), desc="csd", unit="step", disable=rank > 0, initial=start, total=cfg.steps)
+    for step in bar:
+        for grp in opt.param_groups:
+            grp["lr"] = lr_at(step, cfg)
+        batch = {k: v.to(device) for k, v in train_batch(ds, items, weights, processor, cfg, step, rank).items()}
+        labels_t = batch.pop("labels")
+        torch.manual_seed(cfg.seed + step)  # dropout, if the student has any
+        with amp:
+            logits = net(**batch).logits  # (B, T, V)
+        loss = csd_loss(logits, labels_t, cfg.label_smoothing)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        done = step + 1
+        if rank == 0 and (done % cfg.log_every == 0 or done == cfg.steps):
+            rec = {"step": done, "loss": round(loss.item(), 5), "grad_norm": round(gnorm.item(), 4),
+                   "lr": opt.param_groups[0]["lr"], "elapsed_s": round(time.time() - t0, 1),
+                   "cpu_s": round(time.process_time() - c0, 1)}  # process CPU time: honest on a shared machine
+            with open(log_path, "a") as f:
+                f.write(json.dumps(rec) + "\n")
+            bar.set_postfix(loss=f"{rec['loss']:.4f}", gnorm=f"{rec['grad_norm']:.2f}", lr=f"{rec['lr']:.1e}")
+        smoke_over = cfg.smoke > 0 and time.time() - t0 > cfg.smoke
+        if rank == 0 and (done % cfg.save_every == 0 or done == cfg.steps or smoke_over):
+            save_checkpoint(vlm, processor, out, cfg, done, opt, log_path)
+        if smoke_over:
+            print(f"--smoke {cfg.smoke:g}: stopped after {done} steps")
+            break
+    if world > 1:
+        torch.distributed.barrier()
+    if rank == 0:
+        print(f"csd: {step + 1} steps ({(step + 1 - start) / max(time.time() - t0, 1e-9):.2f} steps/s) -> {out}")
+    return out
+
+
+# ----------------------------------------------------------------------------- diagnostics (App. B)
+def make_manifests(ds, held: list[tuple[int, str]], cfg: CSDConfig) -> dict[str, list[dict]]:
+    """natural: natural_size unique frames, uniform, seed 42; balanced: balanced_per_class of each class with
+    at least that many held-out frames, seed 43. Rows: dataset index, episode, frame, label."""
+    ep, fr = ds.column("episode_index"), ds.column("frame_index")
+    row = lambda i, lab: {"index": int(i), "episode_index": int(ep[i]), "frame_index": int(fr[i]), "label": lab}
+    rng = np.random.default_rng(cfg.natural_seed)
+    pick = sorted(rng.choice(len(held), min(cfg.natural_size, len(held)), replace=False).tolist())
+    natural = [row(*held[j]) for j in pick]
+    rng, balanced = np.random.default_rng(cfg.balanced_seed), []
+    for lab in LABELS:
+        pool = [h for h in held if h[1] == lab]
+        if len(pool) >= cfg.balanced_per_class:
+            balanced += [row(*pool[j]) for j in sorted(rng.choice(len(pool), cfg.balanced_per_class, replace=False))]
+    return {"natural": natural, "balanced": balanced}
+
+
+def load_manifests(ds, held, cfg: CSDConfig, folder: Path) -> dict[str, list[dict]]:
+    """The saved manifests in folder (so every model is scored on the same frames), else new ones, saved."""
+    path = folder / "manifests.json"
+    if path.exists():
+        saved = json.loads(path.read_text())
+        if saved.get("dataset") == str(ds.root) and saved.get("num_frames") == len(ds):
+            print(f"eval: reusing manifests {path}")
+            return saved["manifests"]
+        print(f"eval: {path} belongs to another dataset; writing new manifests")
+    man = make_manifests(ds, held, cfg)
+    folder.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"dataset": str(ds.root), "num_frames": len(ds), "manifests": man}, indent=1))
+    return man
+
+
+@torch.no_grad()
+def predict(vlm, processor, ds, manifest: list[dict], cfg: CSDConfig, device, desc: str) -> list[str]:
+    """Greedy generations (eval_max_new_tokens new tokens, batch eval_batch, no test-time augmentation)."""
+    vlm.eval()
+    tasks, outs = ds.column("task_index"), []
+    mode = "image_only" if cfg.image_only else ("paper" if cfg.eval_prompt == "paper" else "train")
+    for s in tqdm(range(0, len(manifest), cfg.eval_batch), desc=desc, unit="batch", leave=False):
+        rows = manifest[s:s + cfg.eval_batch]
+        images = [ds.image(cfg.image_key, r["index"]) for r in rows]
+        prompts = [student_prompt(ds.tasks[int(tasks[r["index"]])], mode) for r in rows]
+        enc = {k: v.to(device) for k, v in encode(processor, images, prompts, "left").items()}
+        pad = processor.tokenizer.pad_token_id
+        gen = vlm.generate(**enc, max_new_tokens=cfg.eval_max_new_tokens, do_sample=False, pad_token_id=pad)
+        outs += processor.tokenizer.batch_decode(gen[:, enc["input_ids"].shape[1]:], skip_special_tokens=True)
+    return outs
+
+
+def score(refs: list[str], preds: list[str | None]) -> dict:
+    """Micro accuracy, macro over the reference classes present, per-class, prediction counts, confusion."""
+    present = [lab for lab in LABELS if lab in refs]
+    per = {lab: {"n": refs.count(lab), "correct": sum(r == p == lab for r, p in zip(refs, preds))} for lab in present}
+    for v in per.values():
+        v["acc"] = v["correct"] / v["n"]
+    cols = list(LABELS) + ["unparsed"]
+    conf = [[sum(r == a and (p or "unparsed") == b for r, p in zip(refs, preds)) for b in cols] for a in LABELS]
+    correct = sum(r == p for r, p in zip(refs, preds))
+    return {"n": len(refs), "correct": correct, "micro": correct / max(len(refs), 1),
+            "macro": float(np.mean([v["acc"] for v in per.values()])) if per else 0.0, "per_class": per,
+            "pred_dist": dict(Counter(p or "unparsed" for p in preds).most_common()),
+            "confusion": {"rows": list(LABELS), "cols": cols, "counts": conf}}
+
+
+def paired(refs, a, b) -> dict:
+    ca, cb = [r == p for r, p in zip(refs, a)], [r == p for r, p in zip(refs, b)]
+    return {"only_A": sum(x and not y for x, y in zip(ca, cb)), "only_B": sum(y and not x for x, y in zip(ca, cb)),
+            "both": sum(x and y for x, y in zip(ca, cb)), "neither": sum(not x and not y for x, y in zip(ca, cb))}
+
+
+def confusion_png(conf: dict, path: Path, title: str):
+    """The confusion matrix (rows: reference, columns: prediction), shaded by row fraction, with counts."""
+    from PIL import Image, ImageDraw
+    rows, cols, counts = conf["rows"], conf["cols"], np.asarray(conf["counts"], float)
+    cell, left, top = 46, 110, 120
+    img = Image.new("RGB", (left + cell * len(cols) + 10, top + cell * len(rows) + 10), "white")
+    d = ImageDraw.Draw(img)
+    d.text((4, 4), title + "  (rows: reference, columns: prediction)", fill="black")
+    for j, c in enumerate(cols):
+        for k, word in enumerate(c.split()[-2:]):  # "top left" on two lines
+            d.text((left + j * cell + 3, top - 30 + 13 * k), word, fill="black")
+    frac = counts / np.maximum(counts.sum(1, keepdims=True), 1)
+    for i, r in enumerate(rows):
+        d.text((4, top + i * cell + cell // 2 - 5), r, fill="black")
+        for j in range(len(cols)):
+            v = int(255 - 200 * frac[i, j])
+            box = (left + j * cell, top + i * cell, left + (j + 1) * cell - 1, top + (i + 1) * cell - 1)
+            d.rectangle(box, fill=(v, v, 255), outline=(200, 200, 200))
+            if counts[i, j]:
+                d.text((box[0] + 6, box[1] + cell // 2 - 5), str(int(counts[i, j])), fill="black" if v > 120 else "white")
+    img.save(path)
+
+
+def markdown_report(res: dict) -> str:
+    lines = [f"# CSD diagnostics: {res['checkpoint']}", ""]
+    for name, m in res["manifests"].items():
+        lines += [f"## {name} manifest ({m['n']} frames)", "", "| model / baseline | correct | micro | macro |", "|---|---|---|---|"]
+        for key, label in (("untrained", f"untrained ({res['untrained_model']})"),
+                           ("majority", f"majority baseline ({m['majority_label']})"), ("model", "CSD checkpoint")):
+            s = m[key]
+            lines.append(f"| {label} | {s['correct']}/{s['n']} | {100 * s['micro']:.1f} % | {100 * s['macro']:.1f} % |")
+        lines += ["", "| reference label | samples | correct | accuracy |", "|---|---|---|---|"]
+        for lab, v in sorted(m["model"]["per_class"].items(), key=lambda kv: -kv[1]["n"]):
+            lines.append(f"| {lab} | {v['n']} | {v['correct']} | {100 * v['acc']:.1f} % |")
+        lines += ["", "prediction distribution: " + ", ".join(f"{k} {v}" for k, v in m["model"]["pred_dist"].items()),
+                  "", "paired (A = checkpoint, B = untrained): " + ", ".join(f"{k} {v}" for k, v in m["paired"].items()), ""]
+    return "\n".join(lines)
+
+
+FROM_CHECKPOINT = ("vlm", "dataset", "image_key", "teacher", "teacher_noise", "labels", "min_confidence",
+                   "max_episodes", "holdout_frac", "image_only", "image_size", "seed")
+
+
+def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
+    """App. B on the held-out episodes: checkpoint vs the untrained model (or --compare) vs the majority class."""
+    ckpt = Path(cfg.eval)
+    if not (ckpt / "config.json").exists():
+        raise SystemExit(f"--eval {ckpt}: not a checkpoint folder (no config.json)")
+    saved = json.loads((ckpt / "csd_config.json").read_text()) if (ckpt / "csd_config.json").exists() else {}
+    cfg = dataclasses.replace(cfg, **{k: saved[k] for k in FROM_CHECKPOINT if k in saved and k not in (given or {})})
+    device = resolve_device(cfg.device)
+    ds = data.LeRobotDataset(cfg.dataset, required_features=[cfg.image_key])
+    _, _, held = prepare_labels(cfg, ds, device)
+    if not held:
+        raise SystemExit(f"--eval: no accepted labels in the held-out episodes of {cfg.dataset}")
+    folder = Path(cfg.eval_out)
+    manifests = load_manifests(ds, held, cfg, folder)
+    base = cfg.compare or cfg.vlm
+    models = {"model": load_student(str(ckpt), 0, cfg.seed), "untrained": load_student(base, cfg.image_size, cfg.seed, tiny_corpus(ds))}
+    res = {"checkpoint": str(ckpt), "untrained_model": base, "dataset": str(ds.root), "teacher": cfg.teacher,
+           "eval_prompt": cfg.eval_prompt, "manifests": {}}
+    for name, man in manifests.items():
+        if not man:
+            continue
+        refs, raw = [r["label"] for r in man], {}
+        for key, (vlm, proc) in models.items():
+            raw[key] = predict(vlm.to(device), proc, ds, man, cfg, device, f"eval {name} {key}")
+        preds = {k: [parse_label(t) for t in v] for k, v in raw.items()}
+        major = Counter(refs).most_common(1)[0][0]
+        m = {"n": len(man), "majority_label": major, "majority": score(refs, [major] * len(refs)),
+             **{k: score(refs, preds[k]) for k in raw}, "paired": paired(refs, preds["model"], preds["untrained"])}
+        m["unparsed"] = {k: sum(p is None for p in v) for k, v in preds.items()}
+        res["manifests"][name] = m
+        with open(folder / f"samples_{name}.jsonl", "w") as f:
+            for j, r in enumerate(man):
+                f.write(json.dumps({**r, **{f"raw_{k}": raw[k][j] for k in raw}, **{f"pred_{k}": preds[k][j] for k in raw}}) + "\n")
+        confusion_png(m["model"]["confusion"], folder / f"confusion_{name}.png", f"{ckpt.name}, {name} manifest")
+        print(f"eval {name}: micro {100 * m['model']['micro']:.1f} % macro {100 * m['model']['macro']:.1f} % | majority "
+              f"{100 * m['majority']['micro']:.1f} % | untrained {100 * m['untrained']['micro']:.1f} %")
+    (folder / "results.json").write_text(json.dumps(res, indent=2))
+    (folder / "results.md").write_text(markdown_report(res))
+    print(f"eval: -> {folder}/results.json, results.md, confusion_*.png, samples_*.jsonl")
+    return res
+
+
+def main(argv=None):
+    cfg, given = parse_config(argv)
+    try:
+        if cfg.eval:
+            return evaluate(cfg, given)
+        out = train(cfg)
+        if cfg.eval_after and int(os.environ.get("RANK", "0")) == 0:
+            return evaluate(dataclasses.replace(cfg, eval=str(out)), given)
+    except data.DatasetError as e:  # one line naming the file and the feature, not a traceback
+        raise SystemExit(f"csd.py: {e}") from None
+
+
+if __name__ == "__main__":
+    main()

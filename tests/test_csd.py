@@ -1,0 +1,267 @@
+"""csd.py: quantisation, flip table, sampling weights, label-token loss, parsers, the Qwen3-VL teacher path on a
+tiny random model, a 2-step run that resumes, and --eval on a tiny dataset."""
+import json
+from collections import Counter
+
+import numpy as np
+import pytest
+import torch
+
+import csd
+import data
+
+
+# ----------------------------------------------------------------------------- fixtures
+def _write_dataset(root, episodes=5, frames=12, size=64, seed=0):
+    """A LeRobot dataset of coloured squares whose centers are the oracle targets (a few not visible)."""
+    rng = np.random.default_rng(seed)
+    w = data.DatasetWriter(root, data.tabletop_features(size))
+    for e in range(episodes):
+        imgs, xy = np.full((frames, size, size, 3), 128, np.uint8), np.zeros((frames, 2), np.float32)
+        for t in range(frames):
+            cx, cy = rng.integers(6, size - 6, 2)
+            imgs[t, cy - 5:cy + 5, cx - 5:cx + 5] = (230, 20, 20)
+            xy[t] = (cx * 1000 / size, cy * 1000 / size)
+        vis = np.ones(frames, bool)
+        vis[-1] = False
+        w.add_episode({data.LIBERO_IMAGE_KEYS[0]: imgs, data.LIBERO_IMAGE_KEYS[1]: imgs,
+                       data.STATE_KEY: np.zeros((frames, 8)), data.ACTION_KEY: np.zeros((frames, 7)),
+                       data.TARGET_CENTER_KEY: xy, data.TARGET_VISIBLE_KEY: vis},
+                      task=["pick up the red cube", "push the red cube"][e % 2])
+    return w.close()
+
+
+@pytest.fixture(scope="module")
+def tiny_ds(tmp_path_factory):
+    return _write_dataset(tmp_path_factory.mktemp("csd") / "ds")
+
+
+@pytest.fixture(scope="module")
+def student():
+    import model
+    return model.load_vlm("tiny", extra_corpus=[csd.TRAIN_PROMPT])
+
+
+# ----------------------------------------------------------------------------- labels
+def test_quantize_grid_boundaries():
+    col = {0: 0, 333: 0, 334: 1, 667: 1, 668: 2, 1000: 2}
+    for v, q in col.items():
+        assert csd.quantize(v, 500) == csd.LABELS[3 + q]  # middle row, column q
+        assert csd.quantize(500, v) == csd.LABELS[3 * q + 1]  # center column, row q
+    assert csd.quantize(0, 0) == "top left" and csd.quantize(1000, 1000) == "bottom right"
+    assert csd.quantize(500, 500) == "center" and csd.LABELS[4] == "center"
+    assert csd.LABELS == ("top left", "top center", "top right", "middle left", "center", "middle right",
+                          "bottom left", "bottom center", "bottom right")
+    for lab in csd.LABELS:
+        assert csd.quantize(*csd.cell_center(lab)) == lab
+    with pytest.raises(ValueError):
+        csd.quantize(-1, 500)
+
+
+def test_flip_table():
+    expect = {"top left": "top right", "middle left": "middle right", "bottom left": "bottom right",
+              "top center": "top center", "center": "center", "bottom center": "bottom center"}
+    for a, b in expect.items():
+        assert csd.flip_label(a) == b and csd.flip_label(b) == a
+    with pytest.raises(ValueError):
+        csd.flip_label("left")
+    img = np.zeros((4, 6, 3), np.uint8)
+    img[:, 0] = 255  # a bright left column
+    instr = "pick up the cube left of the plate and place it on the right plate"
+    out, lab, text = csd.augment(img, "middle left", instr, np.random.default_rng(0), flip_prob=1.0, jitter=False)
+    assert lab == "middle right" and out[:, -1].min() == 255 and out[:, 0].max() == 0
+    assert text == "pick up the cube right of the plate and place it on the left plate"
+    out, lab, text = csd.augment(img, "middle left", instr, np.random.default_rng(0), flip_prob=0.0, jitter=True)
+    assert lab == "middle left" and text == instr and out.shape == img.shape
+
+
+def test_sampling_weights_sqrt_inverse_frequency_capped_at_10():
+    labels = ["center"] * 400 + ["top left"] * 100 + ["bottom right"] * 1
+    w = csd.sampling_weights(labels)
+    assert w.shape == (501,)
+    np.testing.assert_allclose(w[:400], 1.0)
+    np.testing.assert_allclose(w[400:500], 2.0)  # sqrt(400 / 100)
+    np.testing.assert_allclose(w[500], 10.0)  # sqrt(400) = 20, capped
+
+
+# ----------------------------------------------------------------------------- parsers
+def test_parse_teacher_output_tolerant_of_form_strict_about_meaning():
+    ok = csd.parse_teacher_output('```json\n{"x": 512, "y": "250", "confidence": 0.9}\n```')
+    assert ok == {"x": 512.0, "y": 250.0, "confidence": 0.9}
+    assert csd.parse_teacher_output('The object is here: {"x": 1000, "y": 0, "confidence": 1} done.')["x"] == 1000
+    assert csd.parse_teacher_output('{"point_2d": [10, 20], "confidence": 0.7}')["y"] == 20
+    reasons = Counter()
+    bad = ["", "top left", '{"x": 10, "y": 20}', '{"x": 1001, "y": 5, "confidence": 0.9}',
+           '{"x": -1, "y": 5, "confidence": 0.9}', '{"x": 5, "y": 5, "confidence": 1.5}',
+           '{"x": NaN, "y": 5, "confidence": 0.9}', '{"x": "abc", "y": 5, "confidence": 0.9}',
+           '{"x": true, "y": 5, "confidence": 0.9}', '{"x": 5, "y": 5, "confidence": Infinity}', "{x: 5, y: 5}"]
+    for text in bad:
+        assert csd.parse_teacher_output(text, reasons) is None, text
+    assert sum(reasons.values()) == len(bad)
+    assert reasons["no_json"] == 3 and reasons["xy_out_of_range"] == 2 and reasons["not_a_number"] == 4
+
+
+def test_parse_label_leading_label():
+    assert csd.parse_label("middle right\", 'bottom center', 'bottom right'. Return only") == "middle right"
+    assert csd.parse_label("  'Bottom  Center'") == "bottom center"
+    assert csd.parse_label("center") == "center"
+    assert csd.parse_label(" top leftmiddle left") == "top left"  # begins with the label: read (App. B)
+    assert csd.parse_label("top top center") is None and csd.parse_label("middle") is None
+    assert csd.parse_label("the label is top left") is None and csd.parse_label("") is None
+
+
+# ----------------------------------------------------------------------------- loss
+def test_loss_covers_only_label_tokens(student):
+    vlm, proc = student
+    imgs = [np.zeros((64, 64, 3), np.uint8)] * 2
+    prompts = [csd.student_prompt("pick up the red cube", "train")] * 2
+    batch = csd.make_train_batch(proc, imgs, prompts, ["top left", "center"])
+    labels = batch["labels"]
+    for row, ids, target in zip(labels, batch["input_ids"], ["top left", "center"]):
+        pos = (row != -100).nonzero().flatten()
+        assert proc.tokenizer.decode(ids[pos]) == " " + target  # exactly the label tokens, no end token
+        assert pos.max() == batch["attention_mask"][0].sum() - 1 or row[pos.max() + 1:].eq(-100).all()
+    torch.manual_seed(0)
+    logits = torch.randn(*labels.shape, 50).requires_grad_()
+    labs = labels.clamp(max=49).masked_fill(labels == -100, -100)
+    loss = csd.csd_loss(logits, labs, 0.1)
+    loss.backward()
+    tgt_pos = torch.zeros_like(labs, dtype=torch.bool)
+    tgt_pos[:, :-1] = labs[:, 1:] != -100  # logits at t predict token t + 1
+    assert logits.grad[~tgt_pos].abs().max() == 0 and logits.grad[tgt_pos].abs().sum() > 0
+    manual = []
+    for b in range(2):
+        t = tgt_pos[b].nonzero().flatten()
+        manual.append(torch.nn.functional.cross_entropy(logits[b, t], labs[b, t + 1], label_smoothing=0.1))
+    torch.testing.assert_close(loss, torch.stack(manual).mean())
+
+
+def test_image_only_batches_carry_no_instruction_and_no_position(tiny_ds, student):
+    _, proc = student
+    ds = data.LeRobotDataset(tiny_ds)
+    items = [(i, "top left") for i in range(8)]
+    weights = torch.ones(8, dtype=torch.float64)
+    for image_only, target in ((True, " robot manipulation"), (False, None)):
+        cfg = csd.CSDConfig(image_only=image_only, batch_size=3)
+        batch = csd.train_batch(ds, items, weights, proc, cfg, step=0, rank=0)
+        for ids, labs in zip(batch["input_ids"], batch["labels"]):
+            text = proc.tokenizer.decode(ids[labs == -100])
+            assert ("red cube" in text) != image_only
+            said = proc.tokenizer.decode(labs[labs != -100])
+            assert said == target if image_only else said in (" top left", " top right")  # flipped or not
+
+
+# ----------------------------------------------------------------------------- Qwen3-VL teacher
+def _tiny_qwen(folder):
+    """A random Qwen3-VL (2 layers, 64 wide) with a locally trained tokenizer, saved like a hub checkpoint."""
+    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
+    from transformers import PreTrainedTokenizerFast, Qwen3VLConfig, Qwen3VLForConditionalGeneration
+    from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+    special = ["<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|vision_start|>", "<|vision_end|>",
+               "<|image_pad|>", "<|video_pad|>"]
+    tok = Tokenizer(models.BPE())
+    tok.pre_tokenizer, tok.decoder = pre_tokenizers.ByteLevel(add_prefix_space=False), decoders.ByteLevel()
+    tok.train_from_iterator(['{"x": 500, "y": 250, "confidence": 0.9}', csd.TEACHER_PROMPT], trainers.BpeTrainer(
+        vocab_size=300, special_tokens=special, initial_alphabet=pre_tokenizers.ByteLevel.alphabet()))
+    template = ("{% for m in messages %}<|im_start|>{{ m['role'] }}\n{% for c in m['content'] %}"
+                "{% if c['type'] == 'image' %}<|vision_start|><|image_pad|><|vision_end|>{% else %}{{ c['text'] }}"
+                "{% endif %}{% endfor %}<|im_end|>\n{% endfor %}{% if add_generation_prompt %}<|im_start|>assistant\n{% endif %}")
+    hf = PreTrainedTokenizerFast(tokenizer_object=tok, eos_token="<|im_end|>", pad_token="<|endoftext|>",
+                                 chat_template=template)
+    ids = {s: hf.convert_tokens_to_ids(s) for s in special}
+    cfg = Qwen3VLConfig(
+        text_config=dict(vocab_size=len(hf), hidden_size=64, intermediate_size=128, num_hidden_layers=2,
+                         num_attention_heads=4, num_key_value_heads=2, head_dim=16, pad_token_id=ids["<|endoftext|>"],
+                         rope_parameters={"rope_type": "default", "rope_theta": 10000.0, "mrope_section": [2, 3, 3],
+                                          "mrope_interleaved": True}),
+        vision_config=dict(depth=2, hidden_size=64, intermediate_size=128, num_heads=4, patch_size=16,
+                           spatial_merge_size=2, temporal_patch_size=2, out_hidden_size=64,
+                           num_position_embeddings=64, deepstack_visual_indexes=[1]),
+        image_token_id=ids["<|image_pad|>"], video_token_id=ids["<|video_pad|>"],
+        vision_start_token_id=ids["<|vision_start|>"], vision_end_token_id=ids["<|vision_end|>"])
+    torch.manual_seed(0)
+    Qwen3VLForConditionalGeneration(cfg).save_pretrained(folder)
+    hf.save_pretrained(folder)
+    Qwen2VLImageProcessorPil(patch_size=16, merge_size=2, temporal_patch_size=2, min_pixels=32 * 32,
+                             max_pixels=64 * 64).save_pretrained(folder)
+    (folder / "chat_template.jinja").write_text(template)
+    return folder
+
+
+def test_qwen_teacher_tiny_end_to_end(tiny_ds, tmp_path):
+    teacher = csd.load_qwen_teacher(str(_tiny_qwen(tmp_path / "qwen")), torch.device("cpu"), batch_size=4)
+    ds = data.LeRobotDataset(tiny_ds)
+    prompt = teacher.prompt("pick up the red cube")
+    assert "<|image_pad|>" in prompt and "pick up the red cube" in prompt and prompt.endswith("assistant\n")
+    texts = teacher.generate([ds.image(data.LIBERO_IMAGE_KEYS[0], i) for i in range(3)], [ds.tasks[0]] * 3)
+    assert len(texts) == 3 and texts == teacher.generate([ds.image(data.LIBERO_IMAGE_KEYS[0], i) for i in range(3)],
+                                                         [ds.tasks[0]] * 3)  # greedy: deterministic
+    canned = iter(['{"x": 900, "y": 100, "confidence": 0.8}', '{"x": 10, "y": 10, "confidence": 0.2}', "garbage"] * 10)
+    teacher.generate = lambda images, instr: [next(canned) for _ in images]  # what a real teacher might print
+    store = data.LabelStore(tmp_path / "labels.parquet")
+    csd.label_frames(ds, teacher, np.arange(6), store, data.LIBERO_IMAGE_KEYS[0])
+    rows = [store.get(0, f) for f in range(6)]
+    assert [r["label"] for r in rows] == ["top right", None, None] * 2  # c >= 0.5 kept, low c and garbage rejected
+    assert rows[0]["teacher"] == "qwen" and teacher.reasons["no_json"] == 2
+    reloaded = data.LabelStore(tmp_path / "labels.parquet").load()
+    assert len(reloaded) == 6 and reloaded.get(0, 0)["x"] == 900
+
+
+# ----------------------------------------------------------------------------- training and eval
+def _flags(ds, out, steps, *extra):
+    return ["--dataset", str(ds), "--out", str(out), "--steps", str(steps), "--batch_size", "2", "--log_every", "1",
+            "--save_every", "2", "--warmup_steps", "2", "--schedule", "constant", "--eval_after", "false",
+            "--frame_stride", "2", *extra]
+
+
+def _losses(out):
+    return [json.loads(l)["loss"] for l in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_ds, tmp_path_factory):
+    """4 straight steps -> a.ckpt (shared by the resume and eval tests)."""
+    out = tmp_path_factory.mktemp("run") / "a.ckpt"
+    csd.main(_flags(tiny_ds, out, 4))
+    return out
+
+
+def test_two_steps_then_resume_matches_four_straight(tiny_ds, trained, tmp_path):
+    csd.main(_flags(tiny_ds, tmp_path / "b.ckpt", 4, "--smoke", "1e-9"))  # stops after 1 step
+    assert len(_losses(tmp_path / "b.ckpt")) == 1
+    csd.main(_flags(tiny_ds, tmp_path / "b.ckpt", 2, "--resume", "true"))  # to step 2
+    csd.main(_flags(tiny_ds, tmp_path / "b.ckpt", 4, "--resume", "true"))  # to step 4
+    a, b = _losses(trained), _losses(tmp_path / "b.ckpt")
+    assert len(a) == len(b) == 4
+    np.testing.assert_allclose(a, b, rtol=1e-4)
+    ckpt = trained
+    assert (ckpt / "config.json").exists() and (ckpt / "model.safetensors").exists()
+    assert json.loads((ckpt / "csd_config.json").read_text())["step"] == 4
+    import model
+    vlm, proc = model.load_vlm(str(ckpt))  # Hugging Face layout: loads back with from_pretrained
+    assert proc.tokenizer("center")["input_ids"]
+    with pytest.raises(SystemExit):
+        csd.main(_flags(tiny_ds, tmp_path / "none.ckpt", 2, "--resume", "true"))
+
+
+def test_eval_writes_manifests_and_metrics(trained, tmp_path):
+    out = tmp_path / "eval"
+    flags = ["--eval", str(trained), "--eval_out", str(out), "--natural_size", "10", "--balanced_per_class", "4",
+             "--eval_max_new_tokens", "4"]
+    res = csd.main(flags)
+    man = json.loads((out / "manifests.json").read_text())["manifests"]
+    assert len(man["natural"]) == 10 and len({r["index"] for r in man["natural"]}) == 10
+    assert all(r["episode_index"] == 4 for r in man["natural"])  # the held-out episode (last 20 %)
+    counts = Counter(r["label"] for r in man["balanced"])
+    assert set(counts.values()) <= {4}
+    nat = res["manifests"]["natural"]
+    refs = [r["label"] for r in man["natural"]]
+    assert nat["majority"]["correct"] == Counter(refs).most_common(1)[0][1]
+    assert nat["paired"]["only_A"] + nat["paired"]["only_B"] + nat["paired"]["both"] + nat["paired"]["neither"] == 10
+    assert sum(map(sum, nat["model"]["confusion"]["counts"])) == 10
+    for f in ("results.json", "results.md", "confusion_natural.png", "samples_natural.jsonl"):
+        assert (out / f).exists(), f
+    samples = [json.loads(l) for l in (out / "samples_natural.jsonl").read_text().splitlines()]
+    assert len(samples) == 10 and "raw_model" in samples[0] and "raw_untrained" in samples[0]
+    res2 = csd.main(flags)  # the saved manifests are reused: identical frames, identical scores
+    assert res2["manifests"]["natural"]["model"] == nat["model"]
