@@ -1,0 +1,658 @@
+"""Stage 2 of XS-VLA: Latent Flow Matching (LFM) training, from a CSD checkpoint to a policy.
+
+Implements Method §Stage 2 and App. A.2 of the paper, with the transfer of App. A.1:
+  theta_VLM(0) <- theta_CSD                      (--init csd.ckpt: model.load_csd_backbone)
+  A_tau = (1 - tau) * eps + tau * A,  u = A - eps,  tau ~ Beta          (in model.XSVLA.forward)
+  L_FM  = Huber_delta(v_theta(A_tau, o, z, tau) - u), padded steps masked (in model.XSVLA.forward)
+  L_KL  = KL(q(z | A, c) || N(0, I))
+  L     = lambda_FM * L_FM + lambda_KL(step) * L_KL,  lambda_KL linear from 0 over the first
+          kl_warmup_steps (10,000 at paper scale), lambda_FM = 1.
+Everything (vision, language, expert, CVAE) trains end to end. At inference z = 0, so the
+held-out flow loss is logged with the posterior z and with z = 0 (the "z = 0 gap"): a decoder
+that leans on z shows a gap, a collapsed latent shows none and a KL near 0.
+
+    python lfm.py --init csd.ckpt                        # embedded default (tiny) -> lfm.ckpt/
+    python lfm.py --init none --out lfm_only.ckpt        # "LFM only": vanilla backbone
+    python lfm.py --init csd.ckpt --no_latent --out csd_fm.ckpt   # "w/o LFM": plain flow matching
+    python lfm.py --resume                               # continue lfm.ckpt/ with the same data order
+    python lfm.py --smoke                                # a few steps, seconds
+    torchrun --nproc_per_node 8 lfm.py --preset paper --dataset HuggingFaceVLA/libero --init csd.ckpt
+
+Choices where the paper is silent (named, with their source):
+- optimiser AdamW, betas (0.9, 0.95), eps 1e-8, grad-norm clip 10, linear warmup then cosine
+  decay to min_lr at the last step (SmolVLA's recipe; paper preset lr 1e-4 -> 2.5e-6, 1,000
+  warmup steps, weight decay 1e-10, batch 32 per process). lambda_FM = 1 (only the ratio
+  to lambda_KL matters; model flag --lambda_fm). The final lambda_KL = 3e-3 is this repo's
+  choice from the z = 0 diagnostic (the paper gives only the warmup length): on 80 tabletop
+  demos (64 px, batch 16, KL summed over 32 latent dims) the held-out z = 0 flow loss exceeded
+  the posterior-z one by +149 % at 1e-4 and +56 % at 1e-3 after 800 steps (the decoder leans
+  on z), by <= 0.4 % at 3e-3 (KL 0.09-0.26 nats) and at 1e-2 (KL 0.01: collapsed).
+- bf16 autocast: on CUDA, and on CPU for the paper geometry (AMX); the tiny preset measured
+  about 2x slower in bf16 than fp32 on this CPU, so it trains in fp32 there (--dtype to force).
+- the tiny preset keeps the paper's ratio of KL warmup to training length (10k / 160k = 1/16)
+  and says so at start.
+- held-out diagnostics use the last `holdout_frac` of the episodes (data.split_episodes); the
+  policy trains on the rest. `--holdout_frac 0` trains on every episode and then reports the
+  diagnostic on training frames (labelled as such).
+- data order is a pure function of (seed, step, rank): epoch e is a permutation seeded by
+  (seed, e), step k of the epoch takes its k-th global batch and rank r its r-th slice; the
+  model's random draws (tau, eps, z noise, dropout) are seeded by (seed, step, rank). So a
+  resumed run repeats an uninterrupted one exactly on CPU (same thread count), and the order
+  does not depend on the number of DataLoader workers.
+- `--batch_size` is per process; the effective batch is batch_size x world size.
+"""
+import argparse
+import contextlib
+import dataclasses
+import json
+import math
+import os
+import shutil
+import signal
+import sys
+import time
+import typing
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from tqdm import tqdm
+
+import data
+import model
+
+# ----------------------------------------------------------------------------- config
+PAPER_STEPS, PAPER_KL_WARMUP = 160_000, 10_000  # App. A.2 (SPEC.md stage-2 table)
+
+PRESETS = {  # training defaults per model preset; a flag overrides any of them
+    # tiny: sized for <= 45 min on a 2-core CPU (README: measured samples/s); kl_weight from the z = 0 diagnostic
+    "tiny": dict(steps=3000, batch_size=32, lr=3e-4, min_lr=3e-5, warmup_steps=100, weight_decay=1e-2,
+                 kl_weight=3e-3, kl_warmup_steps=None, eval_every=250, eval_batches=4, save_every=250, num_workers=1),
+    "paper": dict(steps=PAPER_STEPS, batch_size=32, lr=1e-4, min_lr=2.5e-6, warmup_steps=1000, weight_decay=1e-10,
+                  kl_weight=3e-3, kl_warmup_steps=PAPER_KL_WARMUP, eval_every=5000, eval_batches=8, save_every=10_000,
+                  num_workers=4),
+}
+SMOKE = dict(steps=4, batch_size=2, warmup_steps=2, eval_every=2, eval_batches=1, save_every=2, num_workers=0)
+
+
+@dataclass
+class TrainConfig:
+    preset: str = "tiny"  # model and training preset: tiny | paper
+    init: str = "none"  # stage-1 checkpoint folder (csd.ckpt/) whose backbone initialises the VLM, or "none"
+    no_latent: bool = False  # "w/o LFM": no CVAE, no z token (standard SmolVLA flow matching)
+    dataset: str = data.DEFAULT_DATASET  # LeRobot dataset folder or hub id; the embedded one is recorded if missing
+    image_keys: str = ",".join(data.LIBERO_IMAGE_KEYS)  # comma-separated camera features, in model order
+    state_key: str = data.STATE_KEY  # proprioceptive state feature
+    action_key: str = data.ACTION_KEY  # action feature
+    holdout_frac: float = 0.1  # last fraction of episodes held out for the z = 0 diagnostic (0: none)
+    out: str = "lfm.ckpt"  # checkpoint folder (written atomically)
+    metrics: str = ""  # metrics.jsonl path; "" = runs/<out name>/metrics.jsonl beside out
+    steps: int | None = None  # optimiser steps in total (schedule length); None = preset
+    stop_after: int = 0  # stop (and save) once this step is reached, as if interrupted; 0 = run to `steps`
+    batch_size: int | None = None  # per process; None = preset
+    lr: float | None = None  # peak learning rate; None = preset
+    min_lr: float | None = None  # learning rate at the last step (cosine floor); None = preset
+    warmup_steps: int | None = None  # linear lr warmup; None = preset
+    weight_decay: float | None = None  # AdamW weight decay; None = preset
+    grad_clip: float = 10.0  # max global grad norm (SmolVLA)
+    kl_weight: float | None = None  # lambda_KL after warmup; None = preset
+    kl_warmup_steps: int | None = None  # lambda_KL linear warmup; None = preset (paper 10,000; tiny steps/16)
+    eval_every: int | None = None  # held-out z / z = 0 diagnostic interval; None = preset
+    eval_batches: int | None = None  # held-out batches per diagnostic; None = preset
+    save_every: int | None = None  # checkpoint interval; None = preset
+    num_workers: int | None = None  # DataLoader worker processes decoding images; None = preset
+    threads: int = 0  # torch threads per training process on CPU; 0 = cores / processes - workers, at least 1
+    seed: int = 0  # data order and model noise
+    device: str = "auto"  # auto (cuda if available) | cpu | cuda
+    dtype: str = "auto"  # auto | fp32 | bf16 (autocast); auto = bf16 on cuda and for paper on CPU, fp32 for tiny on CPU
+    resume: bool = False  # continue from the checkpoint in --out (same data order)
+    smoke: bool = False  # a few steps with tiny batches (seconds), for tests and quick checks
+
+    def __post_init__(self):
+        if self.preset not in PRESETS:
+            raise ValueError(f"--preset {self.preset!r}: expected one of {', '.join(PRESETS)}")
+        if self.device not in ("auto", "cpu", "cuda"):
+            raise ValueError(f"--device {self.device!r}: expected auto, cpu or cuda")
+        if self.dtype not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"--dtype {self.dtype!r}: expected auto, fp32 or bf16")
+        if not 0.0 <= self.holdout_frac < 1.0:
+            raise ValueError(f"--holdout_frac {self.holdout_frac}: expected a value in [0, 1)")
+
+    def resolved(self) -> "TrainConfig":
+        """Fill every None: an explicit flag wins, then --smoke's small budget, then the preset."""
+        defaults = {**PRESETS[self.preset], **(SMOKE if self.smoke else {})}
+        cfg = dataclasses.replace(self, **{k: v for k, v in defaults.items() if getattr(self, k) is None})
+        if cfg.kl_warmup_steps is None:  # tiny: the paper's warmup/length ratio, 10k/160k
+            cfg.kl_warmup_steps = max(1, round(cfg.steps * PAPER_KL_WARMUP / PAPER_STEPS))
+        for k in ("steps", "batch_size", "eval_every", "eval_batches", "save_every"):
+            if getattr(cfg, k) < 1:
+                raise ValueError(f"--{k} {getattr(cfg, k)}: expected a positive integer")
+        return cfg
+
+
+MODEL_FLAGS_SKIP = {"use_latent", "state_dim", "action_dim", "num_cameras"}  # set from --no_latent and the dataset
+
+
+def _flag_type(hint):
+    """int | None -> int; bool -> a true/false parser; a type argparse cannot take (tuples...) -> None."""
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    base = args[0] if len(args) == 1 else hint
+    if base is bool:
+        return lambda s: s.lower() in ("1", "true", "yes", "y")
+    return base if base in (int, float, str) else None
+
+
+def parse_args(argv=None) -> tuple[TrainConfig, dict]:
+    """Flat flags from TrainConfig and from model.XSVLAConfig (model flags default to the preset)."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    for f, hint in ((f, typing.get_type_hints(TrainConfig)[f.name]) for f in fields(TrainConfig)):
+        if hint is bool:
+            p.add_argument(f"--{f.name}", nargs="?", const=True, default=f.default, type=_flag_type(bool))
+        else:
+            p.add_argument(f"--{f.name}", type=_flag_type(hint), default=f.default)
+    train_names = {f.name for f in fields(TrainConfig)}
+    mhints = typing.get_type_hints(model.XSVLAConfig)
+    model_names = []
+    for f in fields(model.XSVLAConfig):
+        typ = _flag_type(mhints[f.name])
+        if f.name in train_names or f.name in MODEL_FLAGS_SKIP or typ is None:
+            continue
+        p.add_argument(f"--{f.name}", type=typ, default=None, help="model (default: the preset's value)")
+        model_names.append(f.name)
+    args = vars(p.parse_args(argv))
+    try:
+        cfg = TrainConfig(**{k: args[k] for k in train_names})
+    except ValueError as e:
+        raise SystemExit(f"lfm.py: {e}") from None
+    return cfg, {k: args[k] for k in model_names if args[k] is not None}
+
+
+# ----------------------------------------------------------------------------- schedules (pure)
+def lr_at(step: int, lr: float, min_lr: float, warmup_steps: int, total_steps: int) -> float:
+    """Learning rate for the update with 0-based index `step`: linear warmup to lr, cosine to min_lr at the end."""
+    if step < warmup_steps:
+        return lr * (step + 1) / warmup_steps
+    progress = min(1.0, (step - warmup_steps) / max(1, total_steps - 1 - warmup_steps))
+    return min_lr + 0.5 * (lr - min_lr) * (1.0 + math.cos(math.pi * progress))
+
+
+def kl_weight_at(step: int, kl_weight: float, warmup_steps: int) -> float:
+    """lambda_KL for the update with 0-based index `step`: 0 at step 0, linear to kl_weight at warmup_steps."""
+    if warmup_steps <= 0:
+        return kl_weight
+    return kl_weight * min(1.0, step / warmup_steps)
+
+
+def step_seed(seed: int, step: int, rank: int = 0) -> int:
+    """Seed of the model's random draws (tau, eps, z noise, dropout) at one step on one rank."""
+    return (seed * 1_000_003 + step) * 1024 + rank
+
+
+class StepBatchSampler(torch.utils.data.Sampler):
+    """Batches of dataset indices for steps [start, stop) on one rank: a pure function of (seed, step, rank)."""
+
+    def __init__(self, n: int, batch_size: int, seed: int, start: int, stop: int, rank: int = 0, world: int = 1):
+        self.n, self.batch_size, self.seed, self.start, self.stop = n, batch_size, seed, start, stop
+        self.rank, self.world, self._order = rank, world, (-1, None)
+        self.per_epoch = n // (batch_size * world)
+        if self.per_epoch < 1:
+            raise SystemExit(f"lfm.py: {n} training frames cannot fill one batch of {batch_size} x {world} processes")
+
+    def epoch_order(self, epoch: int) -> torch.Tensor:
+        if self._order[0] != epoch:  # one permutation per epoch, seeded by (seed, epoch)
+            self._order = (epoch, torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed * 7919 + epoch)))
+        return self._order[1]
+
+    def batch(self, step: int) -> list[int]:
+        epoch, k = divmod(step, self.per_epoch)
+        g0 = (k * self.world + self.rank) * self.batch_size
+        return self.epoch_order(epoch)[g0:g0 + self.batch_size].tolist()
+
+    def __iter__(self):
+        for step in range(self.start, self.stop):
+            yield self.batch(step)
+
+    def __len__(self) -> int:
+        return max(0, self.stop - self.start)
+
+
+# ----------------------------------------------------------------------------- data
+def open_dataset(cfg: TrainConfig, image_keys: list[str], rank: int) -> data.LeRobotDataset:
+    """The training dataset, validated for the features the policy needs before anything trains."""
+    if cfg.dataset == data.DEFAULT_DATASET:
+        if rank == 0:
+            data.ensure_embedded_dataset(cfg.dataset)
+        if dist.is_initialized():
+            dist.barrier()
+    needed = [*image_keys, cfg.state_key, cfg.action_key]
+    try:
+        ds = data.LeRobotDataset(cfg.dataset)
+    except (data.DatasetError, ValueError) as e:
+        raise SystemExit(f"lfm.py: {e}") from None
+    missing = [k for k in needed if k not in ds.features]
+    if missing:
+        raise SystemExit(f"lfm.py: dataset {ds.root} has no feature {', '.join(map(repr, missing))} "
+                         f"(it has: {', '.join(sorted(ds.features))}); choose with --image_keys/--state_key/--action_key")
+    return ds
+
+
+def dataset_stats(ds: data.LeRobotDataset, keys: list[str]) -> dict:
+    """Per-dim normalisation stats keyed by feature name (mean, std, min, max): meta/stats.json where it has them,
+    else computed from the data."""
+    have = ds.stats and all(k in ds.stats and "mean" in ds.stats[k] and "std" in ds.stats[k] for k in keys)
+    if not have:
+        print(f"computing normalisation stats for {', '.join(keys)} ({len(ds)} frames)")
+    stats = {k: ds.stats[k] for k in keys} if have else data.compute_stats(ds, keys)
+    return {k: {s: v for s, v in d.items() if s in ("mean", "std", "min", "max")} for k, d in stats.items()}
+
+
+def check_stats(stats: dict, mcfg, state_key: str, action_key: str, where: str):
+    """Stats must exist for state and action and have the model's dims."""
+    for key, dim in ((state_key, mcfg.state_dim), (action_key, mcfg.action_dim)):
+        if key not in (stats or {}):
+            raise SystemExit(f"lfm.py: {where}: no normalisation stats for '{key}' (have: {sorted(stats or {})})")
+        got = int(np.asarray(stats[key]["mean"]).size)
+        if got != dim:
+            raise SystemExit(f"lfm.py: {where}: stats for '{key}' have {got} dims, the model expects {dim}")
+
+
+def to_device(items: dict, policy, device) -> dict:
+    """Collated ChunkDataset items -> the model's batch (instructions tokenised here, tensors on device)."""
+    tokens, mask = policy.tokenize(list(items["task"]))
+    nb = device.type == "cuda"
+    keys = ("images", "state", "actions", "action_is_pad")
+    return {**{k: items[k].to(device, non_blocking=nb) for k in keys},
+            "lang_tokens": tokens.to(device), "lang_mask": mask.to(device)}
+
+
+def _worker_init(_):
+    torch.set_num_threads(1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle (it saves)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def make_loader(ds, sampler, workers: int, device) -> torch.utils.data.DataLoader:
+    kw = dict(num_workers=workers, pin_memory=device.type == "cuda", worker_init_fn=_worker_init)
+    if workers > 0:
+        kw.update(prefetch_factor=4, persistent_workers=False)
+    return torch.utils.data.DataLoader(ds, batch_sampler=sampler, **kw)
+
+
+# ----------------------------------------------------------------------------- policy and checkpoints
+TRAIN_STATE = "training_state.pt"  # optimizer state and step, inside the checkpoint folder (weights_only load)
+
+
+def feature_dim(ds: data.LeRobotDataset, key: str) -> int:
+    return int(np.prod(ds.features[key].get("shape") or [1]))
+
+
+def print_transfer_report(report: dict, init: str):
+    """load_csd_backbone's report: what was copied from the stage-1 checkpoint, what was not, and why."""
+    print(f"transfer report ({init} -> policy VLM): copied {len(report['copied'])} tensors, "
+          f"skipped {len(report['skipped'])}")
+    by_reason: dict[str, list[str]] = {}
+    for name, reason in report["skipped"]:
+        by_reason.setdefault(str(reason), []).append(name)
+    lines = [(f"skipped ({reason})", names) for reason, names in by_reason.items()]
+    lines += [(k, list(v)) for k, v in report.items() if k not in ("copied", "skipped")]
+    for what, names in lines:
+        print(f"  {what}: {len(names)}: {', '.join(map(str, names[:3]))}{' ...' if len(names) > 3 else ''}")
+
+
+def check_init(init: str):
+    """--init must be a SmolVLM checkpoint folder (csd.ckpt/), checked before anything is built from it."""
+    path = Path(init) / "config.json"
+    if not path.exists():
+        raise SystemExit(f"lfm.py: --init {init}: not a checkpoint folder (no config.json); "
+                         f"run `python csd.py` first or pass --init none")
+    meta = json.loads(path.read_text())
+    if meta.get("model_type") != "smolvlm":
+        hint = "; it is an lfm.py policy checkpoint: continue it with --out and --resume" if "xsvla" in meta else ""
+        raise SystemExit(f"lfm.py: --init {init}: config.json has model_type {meta.get('model_type')!r}, expected "
+                         f"'smolvlm' (a csd.ckpt/ written by csd.py){hint}")
+
+
+def build_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], stats: dict):
+    """XSVLA for this dataset's dims; --init loads the VLM from the stage-1 checkpoint and reports the transfer
+    (App. A.1: theta_VLM(0) <- theta_CSD; the checkpoint's geometry and tokenizer, so no hub download)."""
+    dims = dict(state_dim=feature_dim(ds, cfg.state_key), action_dim=feature_dim(ds, cfg.action_key),
+                num_cameras=len(image_keys), use_latent=not cfg.no_latent)
+    init = cfg.init if cfg.init.lower() != "none" else None
+    if init:
+        check_init(init)
+    try:
+        mcfg = model.XSVLAConfig.preset(cfg.preset, **({"vlm": init} if init else {}), **overrides, **dims)
+        check_stats(stats, mcfg, cfg.state_key, cfg.action_key, f"dataset {ds.root}")
+        torch.manual_seed(cfg.seed)  # the random parts (tiny VLM, expert, CVAE) start the same for a seed
+        policy = model.XSVLA(mcfg)
+        if init:
+            print_transfer_report(model.load_csd_backbone(policy, init), init)
+    except (TypeError, ValueError, OSError) as e:
+        raise SystemExit(f"lfm.py: building the policy{f' from --init {init}' if init else ''}: {e}") from None
+    policy.stats = stats
+    return policy
+
+
+def save_checkpoint(out: Path, policy, optimizer, step: int, train_config: dict, metrics_path: Path):
+    """Write out/ atomically: a complete temporary folder, then renamed over the old one."""
+    tmp, old = out.with_name(f".{out.name}.tmp"), out.with_name(f".{out.name}.old")
+    shutil.rmtree(tmp, ignore_errors=True)
+    policy.save_pretrained(str(tmp), stats=policy.stats, train_config={**train_config, "step": step})
+    torch.save({"step": step, "optimizer": optimizer.state_dict()}, tmp / TRAIN_STATE)
+    if metrics_path.exists():
+        shutil.copyfile(metrics_path, tmp / "metrics.jsonl")
+    shutil.rmtree(old, ignore_errors=True)
+    if out.exists():
+        out.rename(old)
+    tmp.rename(out)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def load_checkpoint(out: Path, device):
+    """(policy, training state) from out/ (or the previous copy if a save was cut between its renames)."""
+    old = out.with_name(f".{out.name}.old")
+    ckpt = out if (out / TRAIN_STATE).exists() else old if (old / TRAIN_STATE).exists() else None
+    if ckpt is None:
+        raise SystemExit(f"lfm.py: --resume: no training checkpoint in {out} (no {TRAIN_STATE}); "
+                         f"start without --resume")
+    policy = model.XSVLA.from_pretrained(str(ckpt), device=str(device))
+    state = torch.load(ckpt / TRAIN_STATE, map_location=device, weights_only=True)
+    return policy, state
+
+
+def make_optimizer(policy, cfg: TrainConfig) -> torch.optim.Optimizer:
+    params = [p for p in policy.parameters() if p.requires_grad]
+    return torch.optim.AdamW(params, lr=cfg.lr, betas=(0.9, 0.95), eps=1e-8, weight_decay=cfg.weight_decay, fused=True)
+
+
+def param_counts(policy) -> str:
+    train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
+    frozen = sum(p.numel() for p in policy.parameters() if not p.requires_grad)
+    return f"{train / 1e6:.2f}M trainable, {frozen / 1e6:.2f}M frozen"
+
+
+# ----------------------------------------------------------------------------- the z = 0 diagnostic
+@torch.no_grad()
+def evaluate(policy, batches, n_batches: int, seed: int, autocast) -> dict:
+    """Held-out flow loss with the posterior z and with z = 0 (paired: the same tau and eps), and the action error
+    of sample_actions (z = 0, as deployed), in normalised units."""
+    was_training = policy.training
+    policy.eval()
+    out = {"flow_loss_z": 0.0, "flow_loss_z0": 0.0, "kl": 0.0, "action_mse_z0": 0.0}
+    with torch.random.fork_rng(devices=[]):
+        for i, b in enumerate(batches):
+            torch.manual_seed(seed + i)
+            actions = b["actions"]  # (B, S, A)
+            tau = model.sample_tau(actions.shape[0], policy.cfg, actions.device)  # (B,)
+            eps = torch.randn_like(actions)
+            with autocast():
+                _, m = policy(b, kl_weight=0.0, noise=eps, tau=tau)
+                _, m0 = policy(b, kl_weight=0.0, noise=eps, tau=tau, z_mode="zero") if policy.cfg.use_latent else (0, m)
+                pred = policy.sample_actions(b, noise=eps).float()
+            keep = (~b["action_is_pad"]).unsqueeze(-1).float()  # (B, S, 1)
+            err = ((pred - actions) ** 2 * keep).sum() / (keep.sum() * actions.shape[-1]).clamp(min=1)
+            for k, v in (("flow_loss_z", m["flow_loss"]), ("flow_loss_z0", m0["flow_loss"]), ("kl", m["kl"]),
+                         ("action_mse_z0", err)):
+                out[k] += float(v) / n_batches
+    out["z0_gap"] = out["flow_loss_z0"] / max(out["flow_loss_z"], 1e-12) - 1.0
+    policy.train(was_training)
+    return out
+
+
+# ----------------------------------------------------------------------------- training
+class NonFiniteLoss(Exception):
+    pass
+
+
+def resolve_device(cfg: TrainConfig, local_rank: int) -> torch.device:
+    if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()):
+        if not torch.cuda.is_available():
+            raise SystemExit("lfm.py: --device cuda: no CUDA device is available")
+        torch.cuda.set_device(local_rank)
+        return torch.device("cuda", local_rank)
+    return torch.device("cpu")
+
+
+def use_bf16(cfg: TrainConfig, device) -> bool:
+    """auto: bf16 on CUDA (if supported) and for the paper geometry on CPU (AMX); tiny on CPU measured faster in fp32."""
+    if cfg.dtype != "auto":
+        return cfg.dtype == "bf16"
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return cfg.preset == "paper"
+
+
+class Trainer:
+    """One visible training loop; rank 0 logs and writes, every rank trains its shard."""
+
+    def __init__(self, cfg, policy, optimizer, train_ds, eval_set, device, rank, world, start, bf16):
+        self.cfg, self.policy, self.opt, self.train_ds = cfg, policy, optimizer, train_ds
+        self.eval_set, self.device, self.rank, self.world, self.step = eval_set, device, rank, world, start
+        self.bf16 = bf16
+        self.net = policy
+        if world > 1:
+            ids = [device.index] if device.type == "cuda" else None
+            self.net = torch.nn.parallel.DistributedDataParallel(policy, device_ids=ids, find_unused_parameters=True)
+        self.params = [p for p in policy.parameters() if p.requires_grad]
+        self.out = Path(cfg.out)
+        self.metrics_path = Path(cfg.metrics) if cfg.metrics else self.out.parent / "runs" / self.out.stem / "metrics.jsonl"
+        self.last_saved = start if cfg.resume else None
+        self.totals = {"time": 0.0, "wait": 0.0, "samples": 0}
+
+    def autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16) if self.bf16 else contextlib.nullcontext()
+
+    def open_metrics(self):
+        """Fresh run: empty file. Resume: keep the lines up to the resumed step (drop any written after it)."""
+        if self.rank != 0:
+            return None
+        self.metrics_path.parent.mkdir(parents=True, exist_ok=True)
+        keep = []
+        if self.cfg.resume and self.metrics_path.exists():
+            keep = [l for l in self.metrics_path.read_text().splitlines() if l.strip() and json.loads(l)["step"] <= self.step]
+        self.metrics_path.write_text("".join(l + "\n" for l in keep))
+        return self.metrics_path.open("a")
+
+    def log(self, fh, record: dict):
+        if fh is not None:
+            fh.write(json.dumps(record) + "\n")
+            fh.flush()
+
+    def train_step(self, items) -> dict:
+        cfg, step = self.cfg, self.step
+        batch = to_device(items, self.policy, self.device)
+        lr = lr_at(step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.steps)
+        klw = kl_weight_at(step, cfg.kl_weight, cfg.kl_warmup_steps)
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        torch.manual_seed(step_seed(cfg.seed, step, self.rank))
+        with self.autocast():
+            loss, m = self.net(batch, kl_weight=klw)
+        vals = torch.stack([loss.detach().float(), m["flow_loss"].detach().float(),
+                            m["kl"].detach().float() if "kl" in m else torch.zeros((), device=loss.device)])
+        if self.world > 1:
+            dist.all_reduce(vals)
+            vals = vals / self.world
+        if not torch.isfinite(vals).all():
+            raise NonFiniteLoss(f"loss {vals[0].item()} (flow {vals[1].item()}, kl {vals[2].item()})")
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gnorm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
+        if not torch.isfinite(gnorm):
+            raise NonFiniteLoss(f"grad norm {gnorm.item()} (loss {vals[0].item()})")
+        self.opt.step()
+        self.step += 1
+        loss_v, flow_v, kl_v = vals.tolist()
+        return {"step": self.step, "loss": loss_v, "flow_loss": flow_v, "kl": kl_v, "kl_weight": klw, "lr": lr,
+                "grad_norm": float(gnorm)}
+
+    def save(self):
+        if self.rank == 0:
+            save_checkpoint(self.out, self.policy, self.opt, self.step, dataclasses.asdict(self.cfg) | {"world_size": self.world},
+                            self.metrics_path)
+        self.last_saved = self.step
+
+    def run_eval(self, fh, bar):
+        held_ds, index_lists = self.eval_set
+        if self.rank != 0 or not index_lists:
+            return
+        batches = (to_device(torch.utils.data.default_collate([held_ds[i] for i in idx]), self.policy, self.device)
+                   for idx in index_lists)
+        ev = evaluate(self.policy, batches, len(index_lists), seed=12345, autocast=self.autocast)
+        split = "heldout" if self.cfg.holdout_frac > 0 else "train"
+        self.log(fh, {"step": self.step, "eval_split": split, **{f"eval_{k}": v for k, v in ev.items()}})
+        bar.write(f"step {self.step} eval ({split}): flow z {ev['flow_loss_z']:.4f}  z=0 {ev['flow_loss_z0']:.4f}  "
+                  f"gap {100 * ev['z0_gap']:+.1f}%  kl {ev['kl']:.3f}  action mse z=0 {ev['action_mse_z0']:.4f}")
+
+    def run(self, stop: int):
+        cfg = self.cfg
+        sampler = StepBatchSampler(len(self.train_ds), cfg.batch_size, cfg.seed, self.step, stop, self.rank, self.world)
+        loader = iter(make_loader(self.train_ds, sampler, cfg.num_workers, self.device))
+        fh = self.open_metrics()
+        bar = tqdm(total=stop, initial=self.step, desc="lfm", unit="step", disable=self.rank != 0, dynamic_ncols=True)
+        self.policy.train()
+        try:
+            while self.step < stop:
+                t0 = time.perf_counter()
+                items = next(loader)
+                t1 = time.perf_counter()
+                rec = self.train_step(items)
+                dt, wait = time.perf_counter() - t0, t1 - t0
+                n = cfg.batch_size * self.world
+                self.totals = {"time": self.totals["time"] + dt, "wait": self.totals["wait"] + wait,
+                               "samples": self.totals["samples"] + n}
+                rec.update(samples_per_s=n / dt, data_wait_frac=wait / dt)
+                self.log(fh, rec)
+                bar.update(1)
+                bar.set_postfix(loss=f"{rec['loss']:.4f}", flow=f"{rec['flow_loss']:.4f}", kl=f"{rec['kl']:.3f}",
+                                klw=f"{rec['kl_weight']:.2g}", lr=f"{rec['lr']:.2g}", gn=f"{rec['grad_norm']:.2f}",
+                                sps=f"{rec['samples_per_s']:.1f}", wait=f"{rec['data_wait_frac']:.0%}")
+                if self.step % cfg.eval_every == 0 or self.step == stop:
+                    self.run_eval(fh, bar)
+                if self.step % cfg.save_every == 0 and self.step != stop:
+                    self.save()
+            self.save()
+        except KeyboardInterrupt:
+            bar.write(f"interrupted at step {self.step}: saving {self.out} before exiting")
+            self.save()
+            raise SystemExit(130)
+        except NonFiniteLoss as e:
+            kept = f"the last good checkpoint is {self.out} (step {self.last_saved})" if self.last_saved is not None \
+                else "no checkpoint was written by this run"
+            raise SystemExit(f"lfm.py: non-finite value at step {self.step + 1}: {e}; stopped without saving; {kept}") from None
+        finally:
+            bar.close()
+            if fh is not None:
+                fh.close()
+
+
+def resume_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], device):
+    """The checkpoint in --out and its training state, checked against this run's data and flags."""
+    policy, state = load_checkpoint(Path(cfg.out), device)
+    where = f"--resume {cfg.out}"
+    check_stats(policy.stats, policy.cfg, cfg.state_key, cfg.action_key, where)
+    want = {"use_latent": not cfg.no_latent, "num_cameras": len(image_keys),
+            "state_dim": feature_dim(ds, cfg.state_key), "action_dim": feature_dim(ds, cfg.action_key)}
+    bad = {k: (getattr(policy.cfg, k), v) for k, v in want.items() if getattr(policy.cfg, k) != v}
+    if bad:
+        raise SystemExit(f"lfm.py: {where}: the checkpoint does not fit this run "
+                         f"({', '.join(f'{k}: checkpoint {a}, run {b}' for k, (a, b) in bad.items())})")
+    return policy, state
+
+
+def eval_batches_for(held_ds, n_batches: int, batch_size: int) -> list[list[int]]:
+    """Fixed held-out frames, evenly spaced: the same frames at every diagnostic (decoded each time, not kept)."""
+    n = min(len(held_ds), n_batches * batch_size)
+    idx = np.linspace(0, len(held_ds) - 1, n).astype(int).tolist() if n else []
+    return [idx[i:i + batch_size] for i in range(0, n, batch_size)]
+
+
+def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device) -> Trainer:
+    """Data, policy (fresh, --init, or --resume), optimiser: everything checked before the first step."""
+    say = print if rank == 0 else (lambda *a, **k: None)
+    image_keys = [k.strip() for k in cfg.image_keys.split(",") if k.strip()]
+    ds = open_dataset(cfg, image_keys, rank)
+    train_eps, held_eps = data.split_episodes(ds.num_episodes, cfg.holdout_frac)
+    start, state = 0, None
+    if cfg.resume:
+        policy, state = resume_policy(cfg, overrides, ds, image_keys, device)
+        start = int(state["step"])
+        say(f"resuming {cfg.out} at step {start}" + (f" (model flags {sorted(overrides)} ignored: the checkpoint's "
+                                                    f"config is used)" if overrides else ""))
+    else:
+        stats = dataset_stats(ds, [cfg.state_key, cfg.action_key]) if rank == 0 or world == 1 else None
+        if world > 1:
+            holder = [stats]
+            dist.broadcast_object_list(holder, src=0)
+            stats = holder[0]
+        with contextlib.redirect_stdout(sys.stdout if rank == 0 else open(os.devnull, "w")):
+            policy = build_policy(cfg, overrides, ds, image_keys, stats)
+    policy.to(device)
+    mcfg = policy.cfg
+    make = lambda eps: data.ChunkDataset(ds, mcfg.chunk_size, image_keys, cfg.state_key, cfg.action_key, eps,
+                                         policy.stats, mcfg.image_size)
+    train_ds, held_ds = make(train_eps), make(held_eps or train_eps)
+    optimizer = make_optimizer(policy, cfg)
+    if state is not None:
+        optimizer.load_state_dict(state["optimizer"])
+    bf16 = use_bf16(cfg, device)
+    say(f"dataset {ds.root}: {ds.num_episodes} episodes, {len(ds)} frames; train {len(train_eps)} episodes "
+        f"({len(train_ds)} frames), held out {len(held_eps)} episodes ({len(held_ds) if held_eps else 0} frames)")
+    say(f"policy: {param_counts(policy)}; use_latent={mcfg.use_latent}; chunk {mcfg.chunk_size}; "
+        f"device {device}, {'bf16 autocast' if bf16 else 'fp32'}, {torch.get_num_threads()} threads")
+    say(f"steps {cfg.steps}, batch {cfg.batch_size} x {world} processes = effective batch {cfg.batch_size * world}; "
+        f"lr {cfg.lr} (warmup {cfg.warmup_steps}, cosine to {cfg.min_lr}); lambda_KL {cfg.kl_weight} warmed up over "
+        f"{cfg.kl_warmup_steps} steps" + (f" (paper: {PAPER_KL_WARMUP} of {PAPER_STEPS}; {cfg.preset} keeps that ratio)"
+                                          if PRESETS[cfg.preset]["kl_warmup_steps"] is None and not cfg.smoke else ""))
+    eval_set = (held_ds, eval_batches_for(held_ds, cfg.eval_batches, cfg.batch_size))
+    return Trainer(cfg, policy, optimizer, train_ds, eval_set, device, rank, world, start, bf16)
+
+
+def init_distributed(cfg: TrainConfig) -> tuple[int, int, torch.device]:
+    """torchrun sets WORLD_SIZE/RANK/LOCAL_RANK: gloo on CPU, nccl on GPU; a plain run is rank 0 of 1."""
+    world, rank, local = (int(os.environ.get(k, d)) for k, d in (("WORLD_SIZE", 1), ("RANK", 0), ("LOCAL_RANK", 0)))
+    device = resolve_device(cfg, local)
+    if world > 1:
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    if device.type == "cpu":  # oversubscribed cores stall every parallel op (measured: 17x slower), so leave
+        local_world = int(os.environ.get("LOCAL_WORLD_SIZE", world))  # a core to each worker and process
+        torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // local_world - cfg.num_workers))
+    return rank, world, device
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt  # SIGTERM (torchrun passing on Ctrl-C, a scheduler's preemption) saves like Ctrl-C
+
+
+def main(argv=None):
+    cfg, overrides = parse_args(argv)
+    try:
+        cfg = cfg.resolved()
+    except ValueError as e:
+        raise SystemExit(f"lfm.py: {e}") from None
+    rank, world, device = init_distributed(cfg)
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        trainer = setup(cfg, overrides, rank, world, device)
+        stop = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
+        if trainer.step >= stop:
+            print(f"{cfg.out} is already at step {trainer.step} (>= {stop}); nothing to do")
+            return trainer
+        trainer.run(stop)
+        if world > 1:
+            dist.barrier()
+        t = trainer.totals
+        if rank == 0:
+            print(f"done: step {trainer.step} -> {cfg.out}; {t['samples'] / max(t['time'], 1e-9):.1f} samples/s, "
+                  f"data wait {100 * t['wait'] / max(t['time'], 1e-9):.1f}% of step time; metrics {trainer.metrics_path}")
+        return trainer
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        if dist.is_initialized():
+            dist.destroy_process_group()
+
+
+if __name__ == "__main__":
+    main()
