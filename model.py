@@ -591,6 +591,8 @@ def check_stats(stats: dict, cfg: XSVLAConfig):
         want = ("state_dim", cfg.state_dim) if name.endswith("state") else \
                ("action_dim", cfg.action_dim) if name.split(".")[-1] in ("action", "actions") else None
         for stat, value in entry.items() if want else ():
+            if stat == "count":  # a frame count (data.compute_stats, meta/stats.json), not a per-dim value
+                continue
             n = torch.as_tensor(value).numel()
             if n != want[1]:
                 raise ValueError(f"stats[{name!r}][{stat!r}] has {n} values, but {want[0]} = {want[1]}")
@@ -600,6 +602,11 @@ def load_csd_backbone(policy: XSVLA, csd_dir) -> dict:
     """App. A.1 Transfer: theta_VLM(0) <- theta_CSD for the vision tower, connector, embeddings and the retained text
     layers; the LM head and truncated layers are skipped. The policy takes the checkpoint's processor.
     -> {"copied": [names], "skipped": [(name, reason)], "policy_only": [policy names the checkpoint lacks]}."""
+    meta_path = Path(csd_dir) / "config.json"
+    model_type = json.loads(meta_path.read_text()).get("model_type") if meta_path.exists() else None
+    if model_type != "smolvlm":  # checked first: from_pretrained on another config can allocate a huge default model
+        raise ValueError(f"load_csd_backbone: {csd_dir} is not a SmolVLM checkpoint (config.json model_type "
+                         f"{model_type!r}, expected 'smolvlm': a csd.ckpt/ written by csd.py)")
     csd = SmolVLMForConditionalGeneration.from_pretrained(csd_dir, dtype=torch.float32)
     own = policy.vlm.state_dict()
     copied, skipped, plan = [], [], []

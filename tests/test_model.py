@@ -165,6 +165,18 @@ def test_load_csd_backbone_copies_reports_and_refuses(tmp_path):
     other_proc.save_pretrained(tmp_path / "bad")
     with pytest.raises(ValueError, match=r"position_embedding.weight has shape \(4, 128\).*expects \(16, 128\)"):
         M.load_csd_backbone(p, tmp_path / "bad")
+    p.save_pretrained(tmp_path / "policy")  # a policy checkpoint is refused before anything is built from it
+    with pytest.raises(ValueError, match="not a SmolVLM checkpoint"):
+        M.load_csd_backbone(p, tmp_path / "policy")
+
+
+def test_check_stats_ignores_count_and_refuses_wrong_dims():
+    cfg = M.XSVLAConfig.preset("tiny", **SMALL)
+    ok = {"observation.state": {"mean": [0.0] * cfg.state_dim, "count": [7]},
+          "action": {"std": [1.0] * cfg.action_dim, "count": [7]}}
+    M.check_stats(ok, cfg)
+    with pytest.raises(ValueError, match=r"stats\['action'\]\['std'\] has 3 values"):
+        M.check_stats({"action": {"std": [1.0] * 3}}, cfg)
 
 
 def test_paper_preset_builds_from_config_without_download():
