@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import data
+import libero_env
 import sim_eval
 import tabletop
 
@@ -180,11 +181,18 @@ def test_missing_libero_is_one_clear_message(monkeypatch):
         sim_eval.main(["--policy", "random", "--suite", "libero_spatial"])
 
 
+def test_flags_help_is_the_field_comment(capsys):
+    with pytest.raises(SystemExit):
+        sim_eval.parse_args(["--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "init state (seed + e) % 50" in out and "--quiet no progress bar" in out
+
+
 def test_quat2axisangle():
     half = np.pi / 4  # 90 degrees about z
-    np.testing.assert_allclose(sim_eval.quat2axisangle([0, 0, np.sin(half), np.cos(half)]), [0, 0, np.pi / 2])
-    np.testing.assert_allclose(sim_eval.quat2axisangle([0, 0, 0, 1]), [0, 0, 0])
-    np.testing.assert_allclose(sim_eval.quat2axisangle([1, 0, 0, 0]), [np.pi, 0, 0])  # 180 about x
+    np.testing.assert_allclose(libero_env.quat2axisangle([0, 0, np.sin(half), np.cos(half)]), [0, 0, np.pi / 2])
+    np.testing.assert_allclose(libero_env.quat2axisangle([0, 0, 0, 1]), [0, 0, 0])
+    np.testing.assert_allclose(libero_env.quat2axisangle([1, 0, 0, 0]), [np.pi, 0, 0])  # 180 about x
 
 
 @libero
@@ -193,7 +201,7 @@ def test_libero_observation_mapping_and_orientation():
     state = eef pos + axis-angle(eef quat) + gripper qpos; 50 fixed init states; reset reproducible."""
     import mujoco
     from robosuite.utils.transform_utils import quat2axisangle
-    env = sim_eval.LiberoEnv("libero_spatial", 0, image_size=128, settle_steps=0)
+    env = libero_env.LiberoEnv("libero_spatial", 0, image_size=128, settle_steps=0)
     try:
         assert len(env.init_states) == 50 and env.max_episode_steps == 220
         obs, _ = env.reset(seed=0, options={"init_state": 7})
@@ -223,11 +231,11 @@ def test_libero_observation_mapping_and_orientation():
 def test_libero_smoke_rollout_every_suite(tmp_path, tiny_ckpt):
     out = run(tmp_path, "--ckpt", tiny_ckpt, "--suite", "libero_all", "--tasks", "0", "--episodes_per_task", "1",
               "--max_steps", "3", "--render_size", "128", "--workers", "2")
-    assert list(out["suites"]) == list(sim_eval.LIBERO_STEP_LIMITS)
+    assert list(out["suites"]) == list(libero_env.LIBERO_STEP_LIMITS)
     for name, s in out["suites"].items():
         ep = s["tasks"][0]["results"][0]
         assert ep["steps"] == 3 and ep["reason"] == "timeout" and ep["error"] is None, (name, ep)
-        assert s["tasks"][0]["instruction"] == sim_eval.libero_task_names(name)[0]
+        assert s["tasks"][0]["instruction"] == libero_env.libero_task_names(name)[0]
 
 
 def test_torchrun_shards_episodes_and_gathers_the_same_results(tmp_path):
