@@ -8,7 +8,8 @@ Implements Method §Stage 1, App. A.1 and App. B of the paper (SPEC.md "Stage 1"
    tokens only, L_CSD = -1/L sum_j log p(s_j | I, l, s_<j), label smoothing 0.1; episodes split 80/20, every
    5th training frame, capped sqrt inverse-frequency sampling, flip with left/right swap, photometric jitter;
 4. `--eval CKPT` scores a checkpoint on the held-out episodes (natural manifest: 500 frames, seed 42; balanced:
-   100 per class with >= 100 frames, seed 43) against the majority baseline and the untrained model.
+   100 per class with >= 100 frames, seed 43) against the majority baseline and the untrained model; that
+   code (App. B) is csd_eval.py, which this file calls.
 
 Teachers: `oracle` (default) reads the simulator's recorded annotation.target_center / target_visible (ground
 truth standing in for a VLM; `--teacher_noise p` replaces a fraction p of labels with a wrong one, as a real
@@ -30,10 +31,9 @@ localisation prompt, after the image, in the model's chat template; the label to
 end token (which is why the paper's student copies prompt text after its label); a flipped frame also swaps
 the words left/right in its instruction ("the cube left of the plate" would otherwise name another cube);
 `--image_only` asks "What does this image show?" and trains on the fixed answer "robot manipulation" (App.
-ablation: same images, no instruction, no position); the untrained model of `--eval` is the base `--vlm` (tiny:
-the same seeded random init); for `--vlm tiny` the tokenizer also learns the prompts and the dataset's
-instructions (model.load_vlm's extra_corpus; the checkpoint carries it); the natural / balanced manifests are
-drawn with numpy's default_rng(42 / 43) and saved to `--eval_out`, and reused when they exist there.
+ablation: same images, no instruction, no position); for `--vlm tiny` the tokenizer also learns the prompts and
+the dataset's instructions (model.load_vlm's extra_corpus; the checkpoint carries it). The eval's own choices
+(the untrained model, the manifests' seeds and reuse) are in csd_eval.py's docstring.
 
     python csd.py                                   # oracle labels -> tiny student -> csd.ckpt/ (+ eval)
     python csd.py --eval csd.ckpt                   # App. B diagnostics -> runs/csd_eval/
@@ -712,168 +712,15 @@ def train(cfg: CSDConfig) -> Path:
     return out
 
 
-# ----------------------------------------------------------------------------- diagnostics (App. B)
-def make_manifests(ds, held: list[tuple[int, str]], cfg: CSDConfig) -> dict[str, list[dict]]:
-    """natural: natural_size unique frames, uniform, seed 42; balanced: balanced_per_class of each class with
-    at least that many held-out frames, seed 43. Rows: dataset index, episode, frame, label."""
-    ep, fr = ds.column("episode_index"), ds.column("frame_index")
-    row = lambda i, lab: {"index": int(i), "episode_index": int(ep[i]), "frame_index": int(fr[i]), "label": lab}
-    rng = np.random.default_rng(cfg.natural_seed)
-    pick = sorted(rng.choice(len(held), min(cfg.natural_size, len(held)), replace=False).tolist())
-    natural = [row(*held[j]) for j in pick]
-    rng, balanced = np.random.default_rng(cfg.balanced_seed), []
-    for lab in LABELS:
-        pool = [h for h in held if h[1] == lab]
-        if len(pool) >= cfg.balanced_per_class:
-            balanced += [row(*pool[j]) for j in sorted(rng.choice(len(pool), cfg.balanced_per_class, replace=False))]
-    return {"natural": natural, "balanced": balanced}
-
-
-def load_manifests(ds, held, cfg: CSDConfig, folder: Path) -> dict[str, list[dict]]:
-    """The saved manifests in folder (so every model is scored on the same frames), else new ones, saved."""
-    path = folder / "manifests.json"
-    if path.exists():
-        saved = json.loads(path.read_text())
-        if saved.get("dataset") == str(ds.root) and saved.get("num_frames") == len(ds):
-            print(f"eval: reusing manifests {path}")
-            return saved["manifests"]
-        print(f"eval: {path} belongs to another dataset; writing new manifests")
-    man = make_manifests(ds, held, cfg)
-    folder.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"dataset": str(ds.root), "num_frames": len(ds), "manifests": man}, indent=1))
-    return man
-
-
-@torch.no_grad()
-def predict(vlm, processor, ds, manifest: list[dict], cfg: CSDConfig, device, desc: str) -> list[str]:
-    """Greedy generations (eval_max_new_tokens new tokens, batch eval_batch, no test-time augmentation)."""
-    vlm.eval()
-    tasks, outs = ds.column("task_index"), []
-    mode = "image_only" if cfg.image_only else ("paper" if cfg.eval_prompt == "paper" else "train")
-    for s in tqdm(range(0, len(manifest), cfg.eval_batch), desc=desc, unit="batch", leave=False):
-        rows = manifest[s:s + cfg.eval_batch]
-        images = [ds.image(cfg.image_key, r["index"]) for r in rows]
-        prompts = [student_prompt(ds.tasks[int(tasks[r["index"]])], mode) for r in rows]
-        enc = {k: v.to(device) for k, v in encode(processor, images, prompts, "left").items()}
-        pad = processor.tokenizer.pad_token_id
-        gen = vlm.generate(**enc, max_new_tokens=cfg.eval_max_new_tokens, do_sample=False, pad_token_id=pad)
-        outs += processor.tokenizer.batch_decode(gen[:, enc["input_ids"].shape[1]:], skip_special_tokens=True)
-    return outs
-
-
-def score(refs: list[str], preds: list[str | None]) -> dict:
-    """Micro accuracy, macro over the reference classes present, per-class, prediction counts, confusion."""
-    present = [lab for lab in LABELS if lab in refs]
-    per = {lab: {"n": refs.count(lab), "correct": sum(r == p == lab for r, p in zip(refs, preds))} for lab in present}
-    for v in per.values():
-        v["acc"] = v["correct"] / v["n"]
-    cols = list(LABELS) + ["unparsed"]
-    conf = [[sum(r == a and (p or "unparsed") == b for r, p in zip(refs, preds)) for b in cols] for a in LABELS]
-    correct = sum(r == p for r, p in zip(refs, preds))
-    return {"n": len(refs), "correct": correct, "micro": correct / max(len(refs), 1),
-            "macro": float(np.mean([v["acc"] for v in per.values()])) if per else 0.0, "per_class": per,
-            "pred_dist": dict(Counter(p or "unparsed" for p in preds).most_common()),
-            "confusion": {"rows": list(LABELS), "cols": cols, "counts": conf}}
-
-
-def paired(refs, a, b) -> dict:
-    ca, cb = [r == p for r, p in zip(refs, a)], [r == p for r, p in zip(refs, b)]
-    return {"only_A": sum(x and not y for x, y in zip(ca, cb)), "only_B": sum(y and not x for x, y in zip(ca, cb)),
-            "both": sum(x and y for x, y in zip(ca, cb)), "neither": sum(not x and not y for x, y in zip(ca, cb))}
-
-
-def confusion_png(conf: dict, path: Path, title: str):
-    """The confusion matrix (rows: reference, columns: prediction), shaded by row fraction, with counts."""
-    from PIL import Image, ImageDraw
-    rows, cols, counts = conf["rows"], conf["cols"], np.asarray(conf["counts"], float)
-    cell, left, top = 46, 110, 120
-    img = Image.new("RGB", (left + cell * len(cols) + 10, top + cell * len(rows) + 10), "white")
-    d = ImageDraw.Draw(img)
-    d.text((4, 4), title + "  (rows: reference, columns: prediction)", fill="black")
-    for j, c in enumerate(cols):
-        for k, word in enumerate(c.split()[-2:]):  # "top left" on two lines
-            d.text((left + j * cell + 3, top - 30 + 13 * k), word, fill="black")
-    frac = counts / np.maximum(counts.sum(1, keepdims=True), 1)
-    for i, r in enumerate(rows):
-        d.text((4, top + i * cell + cell // 2 - 5), r, fill="black")
-        for j in range(len(cols)):
-            v = int(255 - 200 * frac[i, j])
-            box = (left + j * cell, top + i * cell, left + (j + 1) * cell - 1, top + (i + 1) * cell - 1)
-            d.rectangle(box, fill=(v, v, 255), outline=(200, 200, 200))
-            if counts[i, j]:
-                d.text((box[0] + 6, box[1] + cell // 2 - 5), str(int(counts[i, j])), fill="black" if v > 120 else "white")
-    img.save(path)
-
-
-def markdown_report(res: dict) -> str:
-    lines = [f"# CSD diagnostics: {res['checkpoint']}", ""]
-    for name, m in res["manifests"].items():
-        lines += [f"## {name} manifest ({m['n']} frames)", "", "| model / baseline | correct | micro | macro |", "|---|---|---|---|"]
-        for key, label in (("untrained", f"untrained ({res['untrained_model']})"),
-                           ("majority", f"majority baseline ({m['majority_label']})"), ("model", "CSD checkpoint")):
-            s = m[key]
-            lines.append(f"| {label} | {s['correct']}/{s['n']} | {100 * s['micro']:.1f} % | {100 * s['macro']:.1f} % |")
-        lines += ["", "| reference label | samples | correct | accuracy |", "|---|---|---|---|"]
-        for lab, v in sorted(m["model"]["per_class"].items(), key=lambda kv: -kv[1]["n"]):
-            lines.append(f"| {lab} | {v['n']} | {v['correct']} | {100 * v['acc']:.1f} % |")
-        lines += ["", "prediction distribution: " + ", ".join(f"{k} {v}" for k, v in m["model"]["pred_dist"].items()),
-                  "", "paired (A = checkpoint, B = untrained): " + ", ".join(f"{k} {v}" for k, v in m["paired"].items()), ""]
-    return "\n".join(lines)
-
-
-FROM_CHECKPOINT = ("vlm", "dataset", "image_key", "teacher", "teacher_noise", "labels", "min_confidence",
-                   "max_episodes", "holdout_frac", "image_only", "image_size", "seed")
-
-
-def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
-    """App. B on the held-out episodes: checkpoint vs the untrained model (or --compare) vs the majority class."""
-    ckpt = Path(cfg.eval)
-    if not (ckpt / "config.json").exists():
-        raise SystemExit(f"--eval {ckpt}: not a checkpoint folder (no config.json)")
-    saved = json.loads((ckpt / "csd_config.json").read_text()) if (ckpt / "csd_config.json").exists() else {}
-    cfg = dataclasses.replace(cfg, **{k: saved[k] for k in FROM_CHECKPOINT if k in saved and k not in (given or {})})
-    device = resolve_device(cfg.device)
-    ds = data.LeRobotDataset(cfg.dataset, required_features=[cfg.image_key])
-    _, _, held = prepare_labels(cfg, ds, device)
-    if not held:
-        raise SystemExit(f"--eval: no accepted labels in the held-out episodes of {cfg.dataset}")
-    folder = Path(cfg.eval_out)
-    manifests = load_manifests(ds, held, cfg, folder)
-    base = cfg.compare or cfg.vlm
-    models = {"model": load_student(str(ckpt), 0, cfg.seed), "untrained": load_student(base, cfg.image_size, cfg.seed, tiny_corpus(ds))}
-    res = {"checkpoint": str(ckpt), "untrained_model": base, "dataset": str(ds.root), "teacher": cfg.teacher,
-           "eval_prompt": cfg.eval_prompt, "manifests": {}}
-    for name, man in manifests.items():
-        if not man:
-            continue
-        refs, raw = [r["label"] for r in man], {}
-        for key, (vlm, proc) in models.items():
-            raw[key] = predict(vlm.to(device), proc, ds, man, cfg, device, f"eval {name} {key}")
-        preds = {k: [parse_label(t) for t in v] for k, v in raw.items()}
-        major = Counter(refs).most_common(1)[0][0]
-        m = {"n": len(man), "majority_label": major, "majority": score(refs, [major] * len(refs)),
-             **{k: score(refs, preds[k]) for k in raw}, "paired": paired(refs, preds["model"], preds["untrained"])}
-        m["unparsed"] = {k: sum(p is None for p in v) for k, v in preds.items()}
-        res["manifests"][name] = m
-        with open(folder / f"samples_{name}.jsonl", "w") as f:
-            for j, r in enumerate(man):
-                f.write(json.dumps({**r, **{f"raw_{k}": raw[k][j] for k in raw}, **{f"pred_{k}": preds[k][j] for k in raw}}) + "\n")
-        confusion_png(m["model"]["confusion"], folder / f"confusion_{name}.png", f"{ckpt.name}, {name} manifest")
-        print(f"eval {name}: micro {100 * m['model']['micro']:.1f} % macro {100 * m['model']['macro']:.1f} % | majority "
-              f"{100 * m['majority']['micro']:.1f} % | untrained {100 * m['untrained']['micro']:.1f} %")
-    (folder / "results.json").write_text(json.dumps(res, indent=2))
-    (folder / "results.md").write_text(markdown_report(res))
-    print(f"eval: -> {folder}/results.json, results.md, confusion_*.png, samples_*.jsonl")
-    return res
-
-
 def main(argv=None):
     cfg, given = parse_config(argv)
     try:
         if cfg.eval:
+            from csd_eval import evaluate  # App. B lives in csd_eval.py, which imports this module
             return evaluate(cfg, given)
         out = train(cfg)
         if cfg.eval_after and int(os.environ.get("RANK", "0")) == 0:
+            from csd_eval import evaluate
             return evaluate(dataclasses.replace(cfg, eval=str(out)), given)
     except data.DatasetError as e:  # one line naming the file and the feature, not a traceback
         raise SystemExit(f"csd.py: {e}") from None

@@ -1,5 +1,5 @@
 """csd.py: quantisation, flip table, sampling weights, label-token loss, parsers, the Qwen3-VL teacher path on a
-tiny random model, a 2-step run that resumes, and --eval on a tiny dataset."""
+tiny random model, a 2-step run that resumes; csd_eval.py: `csd.py --eval` on a tiny dataset."""
 import json
 from collections import Counter
 
@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import csd
+import csd_eval
 import data
 
 
@@ -257,6 +258,7 @@ def test_eval_writes_manifests_and_metrics(trained, tmp_path):
     nat = res["manifests"]["natural"]
     refs = [r["label"] for r in man["natural"]]
     assert nat["majority"]["correct"] == Counter(refs).most_common(1)[0][1]
+    assert nat["majority"] == csd_eval.score(refs, [nat["majority_label"]] * len(refs))
     assert nat["paired"]["only_A"] + nat["paired"]["only_B"] + nat["paired"]["both"] + nat["paired"]["neither"] == 10
     assert sum(map(sum, nat["model"]["confusion"]["counts"])) == 10
     for f in ("results.json", "results.md", "confusion_natural.png", "samples_natural.jsonl"):
