@@ -1,7 +1,8 @@
 """Speed and memory of the XS-VLA policy (issue 3, "Performance"): parameters, one action chunk, one train step.
 
 chunk_latency_s: one chunk at batch 1 -- prefix encoded once plus all `num_steps` Euler steps of the expert -- in
-fp32 and under bf16 autocast (the action head stays fp32). train_step_s: forward + backward + AdamW step at
+fp32, under bf16 autocast, and with the weights cast to bf16 once ("bf16_weights", the deployment form; the
+action head stays fp32 in both bf16 modes). train_step_s: forward + backward + AdamW step at
 `--batch 8`, both precisions. matmul_tflops and load_avg_1min say how busy the machine was while timing. Random weights (`pretrained=False`), so `--preset paper` needs no download.
 The last line printed is one JSON object.
 
@@ -67,6 +68,11 @@ def timed(fn, repeats: int, device) -> float:
     return statistics.median(times)
 
 
+def chunk_bf16(policy, batch: dict, noise, device):
+    with torch.autocast(device.type, dtype=torch.bfloat16):  # casts inputs to match the bf16 weights
+        return policy.sample_actions(batch, noise=noise)
+
+
 def matmul_tflops(device) -> dict:
     """Calibration measured in the same process: a 2048x2048 matmul's TFLOP/s per precision (a shared or
     throttled machine shows here first; this CPU's quiet figures are about 0.23 fp32 and 1.7 bf16)."""
@@ -118,6 +124,14 @@ def main():
                 opt.zero_grad(set_to_none=True)
             train[precision] = round(timed(step, max(1, bc.repeats // 2), device), 4)
             print(f"train step {precision} (batch {bc.batch}): {train[precision]:.4f} s")
+    # bf16 weights: the deployment form on a bf16-capable CPU/GPU -- the autocast above re-casts every weight at
+    # every call; here they are cast once (the action head stays fp32, as in training). Measured last because it
+    # changes the model in place.
+    policy.eval().to(torch.bfloat16)
+    policy.action_out.float()
+    with torch.inference_mode():
+        latency["bf16_weights"] = round(timed(lambda: chunk_bf16(policy, one, noise, device), bc.repeats, device), 4)
+    print(f"chunk latency bf16 weights: {latency['bf16_weights']:.4f} s")
     calibration = matmul_tflops(device)
     print(f"matmul TFLOP/s: {calibration}")
     peak = (torch.cuda.max_memory_allocated(device) / 2 ** 20 if device.type == "cuda"

@@ -9,7 +9,9 @@ Implements Method §Stage 1, App. A.1 and App. B of the paper (SPEC.md "Stage 1"
    5th training frame, capped sqrt inverse-frequency sampling, flip with left/right swap, photometric jitter;
 4. `--eval CKPT` scores a checkpoint on the held-out episodes (natural manifest: 500 frames, seed 42; balanced:
    100 per class with >= 100 frames, seed 43) against the majority baseline and the untrained model; that
-   code (App. B) is csd_eval.py, which this file calls.
+   code (App. B) is csd_eval.py, which this file calls;
+5. the learning curve: every `--eval_every` steps (and at the last) the same scoring on a fixed subset of that
+   natural manifest and as many training frames -> {"heldout_micro", "train_micro"} records in metrics.jsonl.
 
 Teachers: `oracle` (default) reads the simulator's recorded annotation.target_center / target_visible (ground
 truth standing in for a VLM; `--teacher_noise p` replaces a fraction p of labels with a wrong one, as a real
@@ -22,7 +24,9 @@ with 100 warmup steps and cosine decay (DESIGN.md "Known risk": 1e-3 collapsed);
 not frozen, because a random-init tower has nothing to preserve; and half of the training samples carry App.
 B's eval prompt instead of the training prompt (`--eval_prompt_frac 0.5`), because a student with no language
 pretraining does not carry a label from one prompt to another (measured: 81 % on training frames with the
-training prompt, 48 % with the eval prompt). `tiny_1h` is the same with 12,000 steps.
+training prompt, 48 % with the eval prompt). `tiny_1h` is the same with 12,000 steps. Both score the learning
+curve every 500 steps (`paper`: every 2,000, with each checkpoint) on 128 + 128 frames, not 200 + 200: measured
+on 2 shared CPU cores (csd.ckpt, one thread), 200 + 200 took 8 s, 3.5-4 % of a 500-step interval; 128 + 128 ~4 s.
 
 Choices where the paper is silent: the teacher prompt wording (its content is the paper's); JSON is enforced
 by the parser, not by constrained decoding; the teacher labels only the frames CSD uses (training frames at
@@ -322,6 +326,8 @@ class CSDConfig:
     image_size: int = 0  # student image size (0 = the model's own)
     save_every: int = 2000  # checkpoint interval (steps)
     log_every: int = 25  # metrics.jsonl interval (steps)
+    eval_every: int = 2000  # learning curve: held-out / training accuracy every N steps and at the last (0 = off)
+    eval_every_frames: int = 200  # learning curve: frames per sample (held-out and training; tiny presets 128)
     out: str = "csd.ckpt"  # output checkpoint folder (Hugging Face layout)
     resume: bool = False  # continue from --out's training state
     smoke: float = 0.0  # > 0: stop training after this many seconds (and save)
@@ -346,20 +352,24 @@ class CSDConfig:
             raise ValueError(f"--schedule {self.schedule}: expected constant or cosine")
         if self.eval_prompt not in ("paper", "train"):
             raise ValueError(f"--eval_prompt {self.eval_prompt}: expected paper or train")
-        for k in ("steps", "batch_size", "frame_stride", "save_every", "log_every", "eval_batch"):
+        for k in ("steps", "batch_size", "frame_stride", "save_every", "log_every", "eval_batch", "eval_every_frames"):
             if getattr(self, k) < 1:
                 raise ValueError(f"--{k} must be >= 1, got {getattr(self, k)}")
         for k in ("flip_prob", "eval_prompt_frac", "teacher_noise"):
             if not 0 <= getattr(self, k) <= 1:
                 raise ValueError(f"--{k} must be in [0, 1], got {getattr(self, k)}")
+        if self.eval_every < 0:
+            raise ValueError(f"--eval_every must be >= 0 (0 = no learning curve), got {self.eval_every}")
 
 
 PRESETS = {
     "paper": {},  # App. A.1 as written
     "tiny": {"steps": 3000, "batch_size": 16, "lr": 3e-4, "warmup_steps": 100, "schedule": "cosine",
-             "freeze_vision": False, "save_every": 1000, "eval_prompt_frac": 0.5},
+             "freeze_vision": False, "save_every": 1000, "eval_prompt_frac": 0.5, "eval_every": 500,
+             "eval_every_frames": 128},
     "tiny_1h": {"steps": 12000, "batch_size": 16, "lr": 3e-4, "warmup_steps": 100, "schedule": "cosine",
-                "freeze_vision": False, "save_every": 2000, "eval_prompt_frac": 0.5},
+                "freeze_vision": False, "save_every": 2000, "eval_prompt_frac": 0.5, "eval_every": 500,
+                "eval_every_frames": 128},
 }
 
 
@@ -654,6 +664,37 @@ def open_log(out: Path, resume: bool, start: int) -> Path:
     return log_path
 
 
+def curve_frames(cfg: CSDConfig, ds, items, held) -> dict[str, list[dict]]:
+    """The learning curve's fixed held-out and training frames (csd_eval.curve_samples); {} when it is off."""
+    if cfg.eval_every == 0:
+        return {}
+    if not held:
+        print("csd: no accepted labels in the held-out episodes: no learning curve (--eval_every ignored)")
+        return {}
+    from csd_eval import curve_samples  # csd_eval imports this module
+    samples = curve_samples(ds, items, held, cfg)
+    print(f"csd: learning curve every {cfg.eval_every} steps on {len(samples['heldout'])} held-out + "
+          f"{len(samples['train'])} training frames")
+    return samples
+
+
+def curve_point(vlm, processor, ds, samples, cfg: CSDConfig, device, step: int, log_path: Path) -> dict:
+    """One point of the learning curve -> metrics.jsonl: held-out and training micro accuracy, scored as App. B
+    scores (csd_eval.sample_accuracy). The RNG is forked (training does not see it) and train mode restored."""
+    from csd_eval import sample_accuracy
+    t0 = time.time()
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        acc = sample_accuracy(vlm, processor, ds, samples, cfg, device)
+    vlm.train()
+    if cfg.freeze_vision:
+        vlm.model.vision_model.eval()  # as build_student left it
+    rec = {"step": step, "heldout_micro": acc["heldout_micro"], "train_micro": acc["train_micro"],
+           "eval_frames": len(samples["heldout"]), "eval_s": round(time.time() - t0, 1)}
+    with open(log_path, "a") as f:
+        f.write(json.dumps(rec) + "\n")
+    return rec
+
+
 def train(cfg: CSDConfig) -> Path:
     rank, world, device = setup_distributed(cfg.device)
     if cfg.dataset == data.DEFAULT_DATASET and rank == 0:
@@ -675,9 +716,11 @@ def train(cfg: CSDConfig) -> Path:
         print(f"csd: {len(items)} training frames {dict(Counter(labels))}, {len(held)} held-out; "
               f"{world} process(es) on {device}")
     log_path = open_log(out, resume, start) if rank == 0 else None
+    curve = curve_frames(cfg, ds, items, held) if rank == 0 else {}
     amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
     t0, c0, step = time.time(), time.process_time(), start
     bar = tqdm(range(start, cfg.steps), desc="csd", unit="step", disable=rank > 0, initial=start, total=cfg.steps)
+    postfix = {}
     for step in bar:
         for grp in opt.param_groups:
             grp["lr"] = lr_at(step, cfg)
@@ -698,8 +741,13 @@ def train(cfg: CSDConfig) -> Path:
                    "cpu_s": round(time.process_time() - c0, 1)}  # process CPU time: honest on a shared machine
             with open(log_path, "a") as f:
                 f.write(json.dumps(rec) + "\n")
-            bar.set_postfix(loss=f"{rec['loss']:.4f}", gnorm=f"{rec['grad_norm']:.2f}", lr=f"{rec['lr']:.1e}")
+            postfix.update(loss=f"{rec['loss']:.4f}", gnorm=f"{rec['grad_norm']:.2f}", lr=f"{rec['lr']:.1e}")
+            bar.set_postfix(postfix)
         smoke_over = cfg.smoke > 0 and time.time() - t0 > cfg.smoke
+        if curve and (done % cfg.eval_every == 0 or done == cfg.steps or smoke_over):
+            point = curve_point(vlm, processor, ds, curve, cfg, device, done, log_path)
+            postfix.update(heldout=f"{100 * point['heldout_micro']:.0f}%", train_acc=f"{100 * point['train_micro']:.0f}%")
+            bar.set_postfix(postfix)
         if rank == 0 and (done % cfg.save_every == 0 or done == cfg.steps or smoke_over):
             save_checkpoint(vlm, processor, out, cfg, done, opt, log_path)
         if smoke_over:

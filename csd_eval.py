@@ -5,7 +5,9 @@ frames, default_rng(43)), saved to `--eval_out` and reused when they exist there
 the same frames; greedy generation (16 new tokens, batch 8) read by the leading-label parser (csd.parse_label);
 micro / macro accuracy, per-class accuracy, prediction distribution and confusion against the majority-class
 baseline and the untrained model (the base `--vlm`; tiny: the same seeded random init; or `--compare`), with a
-paired comparison; written as results.json, results.md, confusion_*.png and samples_*.jsonl.
+paired comparison; written as results.json, results.md, confusion_*.png and samples_*.jsonl. csd.py's learning
+curve (`--eval_every`) scores a fixed subset of the natural manifest and as many training frames the same way
+(curve_samples, sample_accuracy).
 
 The flags are csd.py's (CSDConfig); csd.py's `--eval` runs `evaluate` here:
 
@@ -88,6 +90,30 @@ def score(refs: list[str], preds: list[str | None]) -> dict:
             "macro": float(np.mean([v["acc"] for v in per.values()])) if per else 0.0, "per_class": per,
             "pred_dist": dict(Counter(p or "unparsed" for p in preds).most_common()),
             "confusion": {"rows": list(LABELS), "cols": cols, "counts": conf}}
+
+
+def curve_samples(ds, items: list[tuple[int, str]], held: list[tuple[int, str]], cfg: CSDConfig) -> dict[str, list[dict]]:
+    """The fixed frames of csd.py's learning curve (--eval_every): n = eval_every_frames held-out frames spread
+    evenly over the natural manifest (make_manifests', so each is a frame `evaluate` scores; evenly rather than the
+    first n, which lie in the first few held-out episodes), and n training frames drawn once with
+    default_rng(natural_seed), unaugmented. Rows as the manifests' (dataset index, episode, frame, label)."""
+    natural = make_manifests(ds, held, cfg)["natural"]
+    n = min(cfg.eval_every_frames, len(natural), len(items))
+    ep, fr = ds.column("episode_index"), ds.column("frame_index")
+    pick = sorted(np.random.default_rng(cfg.natural_seed).choice(len(items), n, replace=False).tolist())
+    train = [{"index": items[j][0], "episode_index": int(ep[items[j][0]]), "frame_index": int(fr[items[j][0]]),
+              "label": items[j][1]} for j in pick]
+    return {"heldout": [natural[j * len(natural) // n] for j in range(n)], "train": train}
+
+
+def sample_accuracy(vlm, processor, ds, samples: dict[str, list[dict]], cfg: CSDConfig, device) -> dict:
+    """{"<name>_micro": accuracy} per sample, scored as `evaluate` scores: predict (greedy, cfg's eval prompt),
+    the leading-label parser, score. Leaves vlm in eval mode (the caller restores train mode)."""
+    out = {}
+    for name, man in samples.items():
+        preds = [parse_label(t) for t in predict(vlm, processor, ds, man, cfg, device, f"curve {name}")]
+        out[f"{name}_micro"] = round(score([r["label"] for r in man], preds)["micro"], 4)
+    return out
 
 
 def paired(refs, a, b) -> dict:

@@ -1,5 +1,5 @@
 """csd.py: quantisation, flip table, sampling weights, label-token loss, parsers, the Qwen3-VL teacher path on a
-tiny random model, a 2-step run that resumes; csd_eval.py: `csd.py --eval` on a tiny dataset."""
+tiny random model, a 2-step run that resumes, the learning curve (eval does not disturb training); csd_eval.py: `csd.py --eval` on a tiny dataset."""
 import json
 from collections import Counter
 
@@ -212,11 +212,15 @@ def test_qwen_teacher_tiny_end_to_end(tiny_ds, tmp_path):
 def _flags(ds, out, steps, *extra):
     return ["--dataset", str(ds), "--out", str(out), "--steps", str(steps), "--batch_size", "2", "--log_every", "1",
             "--save_every", "2", "--warmup_steps", "2", "--schedule", "constant", "--eval_after", "false",
-            "--frame_stride", "2", *extra]
+            "--frame_stride", "2", "--eval_every", "0", *extra]  # no learning curve unless a test asks
+
+
+def _records(out):
+    return [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
 
 
 def _losses(out):
-    return [json.loads(l)["loss"] for l in (out / "metrics.jsonl").read_text().splitlines()]
+    return [r["loss"] for r in _records(out) if "loss" in r]  # not the learning-curve records
 
 
 @pytest.fixture(scope="module")
@@ -267,3 +271,48 @@ def test_eval_writes_manifests_and_metrics(trained, tmp_path):
     assert len(samples) == 10 and "raw_model" in samples[0] and "raw_untrained" in samples[0]
     res2 = csd.main(flags)  # the saved manifests are reused: identical frames, identical scores
     assert res2["manifests"]["natural"]["model"] == nat["model"]
+
+
+# ----------------------------------------------------------------------------- learning curve
+def test_learning_curve_presets():
+    for argv, every, frames in (([], 500, 128), (["--preset", "tiny_1h"], 500, 128), (["--preset", "paper"], 2000, 200)):
+        cfg, _ = csd.parse_config(argv)
+        assert (cfg.eval_every, cfg.eval_every_frames) == (every, frames), argv
+    with pytest.raises(SystemExit):
+        csd.parse_config(["--eval_every", "-1"])
+
+
+def test_learning_curve_records_and_training_undisturbed(tiny_ds, trained, tmp_path):
+    on = tmp_path / "on.ckpt"  # `trained` is the same 4 steps with the curve off
+    csd.main(_flags(tiny_ds, on, 4, "--eval_every", "3", "--eval_every_frames", "4", "--eval_max_new_tokens", "3"))
+    assert not [r for r in _records(trained) if "heldout_micro" in r]
+    curve = [r for r in _records(on) if "heldout_micro" in r]
+    assert [r["step"] for r in curve] == [3, 4]  # every 3 steps, and the last step
+    for r in curve:
+        assert set(r) == {"step", "heldout_micro", "train_micro", "eval_frames", "eval_s"} and r["eval_frames"] == 4
+        assert 0 <= r["heldout_micro"] <= 1 and 0 <= r["train_micro"] <= 1 and r["eval_s"] >= 0
+    assert len(_losses(on)) == 4 and _losses(on) == _losses(trained)  # eval neither reorders data nor touches the RNG
+    assert json.loads((on / "csd_config.json").read_text())["eval_every"] == 3
+
+
+def test_curve_point_scores_fixed_frames_and_restores_training_state(tiny_ds, trained, tmp_path):
+    ds = data.LeRobotDataset(tiny_ds)
+    cfg = csd.CSDConfig(dataset=str(tiny_ds), eval_every_frames=4, eval_max_new_tokens=4, freeze_vision=True)
+    _, items, held = csd.prepare_labels(cfg, ds, torch.device("cpu"))
+    samples = csd_eval.curve_samples(ds, items, held, cfg)
+    natural = csd_eval.make_manifests(ds, held, cfg)["natural"]
+    assert [r["index"] for r in samples["heldout"]] == [natural[j]["index"] for j in (0, 2, 5, 8)]  # spread, 11 frames
+    assert len({r["index"] for r in samples["train"]}) == 4 and {r["episode_index"] for r in samples["train"]} <= {0, 1, 2, 3}
+    assert all(r["label"] == dict(items)[r["index"]] for r in samples["train"])
+    assert samples == csd_eval.curve_samples(ds, items, held, cfg)  # fixed: the same frames at every point
+    vlm, proc = csd.load_student(str(trained), 0, 0)
+    vlm.train()
+    state = torch.get_rng_state()
+    log = tmp_path / "m.jsonl"
+    rec = csd.curve_point(vlm, proc, ds, samples, cfg, torch.device("cpu"), 7, log)
+    assert torch.equal(torch.get_rng_state(), state)
+    assert vlm.training and vlm.model.text_model.training and not vlm.model.vision_model.training  # frozen: eval
+    assert json.loads(log.read_text()) == rec and rec["step"] == 7 and rec["eval_frames"] == 4
+    raw = csd_eval.predict(vlm, proc, ds, samples["heldout"], cfg, torch.device("cpu"), "check")
+    refs = [r["label"] for r in samples["heldout"]]
+    assert rec["heldout_micro"] == round(csd_eval.score(refs, [csd.parse_label(t) for t in raw])["micro"], 4)

@@ -1,0 +1,418 @@
+"""The README's results section, regenerated from the JSON files under results/ by one command.
+
+Reads (every input optional: a missing file is a row or line marked "not run"; a malformed one stops the run with
+a one-line message naming the file, before anything is written):
+    results/sim/<variant>.json        exactly what `sim_eval.py --json` writes (checked by sim_eval.validate_results).
+        The paper's ablation rows (Table 2), after the two anchors, each evaluated with
+        `python sim_eval.py --ckpt CKPT --workers 2 --json results/sim/<variant>.json` (10 episodes/task, seed 0):
+          expert.json      sim_eval.py --policy expert (scripted, privileged state)     upper anchor
+          random.json      sim_eval.py --policy random                                  lower anchor
+          vanilla.json     lfm.py --init none --no_latent                               SmolVLA-style baseline
+          lfm_only.json    lfm.py --init none
+          image_only.json  csd.py --image_only --out csd_image_only.ckpt; lfm.py --init csd_image_only.ckpt
+          csd_only.json    lfm.py --init csd.ckpt --no_latent
+          xsvla.json       csd.py; lfm.py --init csd.ckpt                               the README pipeline
+        Any other *.json (a reduced or longer budget, e.g. xsvla_3h.json) follows under its file stem.
+    results/csd/<name>/results.json   `python csd.py --eval CKPT --out results/csd/<name>` (csd_eval.py), with its
+        confusion_{natural,balanced}.png beside it; "default" first.
+    results/latent/latent.json        latent_probe.py: probe_accuracy, chance, majority, n_train, n_test
+        [, state_only_accuracy, checkpoint, command], with latent.png beside it.
+Writes:
+    results/RESULTS.md                the tables under a "# Results" title (also printed to stdout)
+    results/success.png               success per suite per variant, 95 % Wilson intervals as error bars (PIL)
+    README.md                         the text between <!-- results:begin --> and <!-- results:end --> (the same
+                                      tables, links relative to the README); without the markers it is left alone
+
+Choices:
+- Cells are whole percent "success [lo, hi]", the interval the JSON's Wilson ci95. Avg is the JSON's average (the
+  mean of the suites, the paper's "Avg."); its interval is Wilson on the episodes pooled over the suites, the same
+  rate whenever every suite has the same number of episodes, as the protocol gives. Steps/episode are pooled too.
+- Failures are pooled over the suites, as fractions of the failed episodes: tabletop.failure_reason()'s
+  wrong_object / nothing_grasped / dropped, and "other" for the rest (other, timeout, sim_error, nonfinite_state).
+- The claim lines compare two rows' averages and say whether their 95 % intervals overlap (no test is run).
+- Paper numbers (PAPER_LIBERO, PAPER_CSD) are LIBERO and Qwen3-VL-4B labels: a different benchmark and teacher.
+
+Run:
+    python results.py                        # results/ -> results/RESULTS.md, results/success.png, README block
+    python results.py --readme ""            # leave the README alone
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import inspect
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from sim_eval import NUM, check_schema, validate_results, wilson
+
+BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
+VARIANTS = {  # file stem -> row label: the anchors, then the paper's ablation order (Table 2)
+    "expert": "scripted expert (anchor)", "random": "random policy (anchor)",
+    "vanilla": "vanilla: no CSD, w/o LFM", "lfm_only": "LFM only", "image_only": "image-only pretraining + LFM",
+    "csd_only": "CSD w/o LFM", "xsvla": "XS-VLA: CSD + LFM"}
+COLUMNS = ("Spatial", "Object", "Goal", "Long")
+SUFFIX = {"spatial": "Spatial", "object": "Object", "goal": "Goal", "long": "Long", "10": "Long"}  # tabletop_/libero_
+FAILURES = ("wrong_object", "nothing_grasped", "dropped", "other")
+# Paper, LIBERO, success % and steps/episode. Per suite: Table 1 "Main results on LIBERO" (tab:main_results; the
+# vanilla row is Vanilla SmolVLA (0.25B)). Avg. and steps: Table 2 "Ablation study on LIBERO" (tab:ablation_libero),
+# which gives no per-suite split for the middle three rows and no steps for vanilla ("-"). Also SPEC.md "Benchmark".
+PAPER_LIBERO = {  # variant: (paper's name, Spatial, Object, Goal, Long, Avg, steps / episode); None = not reported
+    "vanilla": ("Vanilla SmolVLA-0.25B", 87.0, 93.0, 88.0, 63.0, 82.8, None),
+    "lfm_only": ("XS-VLA w/ LFM only", None, None, None, None, 87.4, 174.51),
+    "image_only": ("XS-VLA w/ image-only pretrain", None, None, None, None, 87.0, 173.85),
+    "csd_only": ("XS-VLA w/o LFM", None, None, None, None, 88.8, 177.90),
+    "xsvla": ("XS-VLA", 93.0, 91.0, 88.0, 89.0, 90.3, 172.54)}
+# Paper, App. B: SmolVLM2-256M, CSD step 10,000, Qwen3-VL-4B labels on LIBERO episodes 80-99. (correct, n, micro %,
+# macro %): tab:location-main-results (natural) and tab:balanced-model-comparison (balanced: 5 classes x 100);
+# per class (n, correct): tab:location-per-class and tab:balanced-per-class.
+PAPER_CSD = {
+    "natural": {"untrained": (0, 500, 0.0, 0.0), "majority": (195, 500, 39.0, 12.5), "model": (267, 500, 53.4, 60.7),
+                "per_class": {"center": (195, 82), "middle left": (98, 52), "bottom center": (96, 71),
+                              "middle right": (62, 26), "bottom right": (43, 32), "bottom left": (2, 1),
+                              "top center": (2, 1), "top right": (2, 2)}},
+    "balanced": {"untrained": (0, 500, 0.0, 0.0), "majority": (100, 500, 20.0, 20.0), "model": (293, 500, 58.6, 58.6),
+                 "per_class": {"bottom center": (100, 78), "bottom right": (100, 72), "middle left": (100, 52),
+                               "middle right": (100, 50), "center": (100, 41)}}}
+CLAIMS = (  # (row a, row b, what a - b measures)
+    ("csd_only", "vanilla", "CSD without LFM"), ("xsvla", "lfm_only", "CSD with LFM"),
+    ("xsvla", "image_only", "spatial labels vs image-only pretraining"),
+    ("lfm_only", "vanilla", "LFM without CSD"), ("xsvla", "csd_only", "LFM with CSD"))
+_SCORE = {"n": int, "correct": int, "micro": NUM, "macro": NUM, "per_class": {str: {"n": int, "correct": int}}}
+CSD_SCHEMA = {"checkpoint": str, "manifests": {str: {"n": int, "majority_label": str, "model": _SCORE,
+                                                      "majority": _SCORE, "untrained": _SCORE}}}
+FIG_W, FIG_H = 1000, 560
+PALETTE = [(90, 90, 90), (200, 200, 200), (228, 26, 28), (255, 127, 0), (152, 78, 163), (55, 126, 184), (77, 175, 74),
+           (166, 86, 40), (247, 129, 191), (0, 150, 150), (120, 120, 0)]  # anchors grey, then ColorBrewer Set1
+
+
+@dataclass
+class ResultsConfig:
+    results: str = "results"  # input folder (sim/, csd/, latent/) and where RESULTS.md and success.png go
+    readme: str = "README.md"  # README whose results block is replaced ("" skips)
+
+
+@dataclass
+class Run:
+    stem: str  # file stem under results/sim/
+    label: str  # row label
+    path: Path | None = None  # None: not run
+    d: dict | None = None  # the sim_eval.py results
+
+
+# ----------------------------------------------------------------------------- reading
+def checked(path: Path, check, what: str):
+    """The JSON at path, passed through check; either failure is one line naming the file."""
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"{path}: cannot read as JSON ({' '.join(str(e).split())})")
+    try:
+        check(d)
+    except (ValueError, TypeError, KeyError, AttributeError) as e:
+        raise SystemExit(f"{path}: not {what} ({' '.join(str(e).split())})")
+    return d
+
+
+def load_sim(folder: Path) -> list[Run]:
+    """Known variants in the table's order (not run where the file is missing), then other stems sorted."""
+    files = {p.stem: p for p in sorted(folder.glob("*.json"))} if folder.is_dir() else {}
+    runs = [Run(s, VARIANTS.get(s, s)) for s in [*VARIANTS, *sorted(set(files) - set(VARIANTS))]]
+    for r in runs:
+        if r.stem in files:
+            r.path, r.d = files[r.stem], checked(files[r.stem], validate_results, "a sim_eval.py results file")
+    return runs
+
+
+def load_csd(folder: Path) -> list[tuple[Path, dict]]:
+    paths = sorted(folder.glob("*/results.json"), key=lambda p: (p.parent.name != "default", p.parent.name))
+    return [(p, checked(p, lambda d: check_schema(d, CSD_SCHEMA), "a csd_eval.py results file")) for p in paths]
+
+
+def load_latent(folder: Path) -> tuple[Path, dict] | None:
+    p = folder / "latent.json"
+    schema = {"probe_accuracy": NUM, "chance": NUM}
+    return (p, checked(p, lambda d: check_schema(d, schema), "a latent_probe.py results file")) if p.is_file() else None
+
+
+# ----------------------------------------------------------------------------- numbers
+def columns(d: dict) -> dict[str, dict]:
+    """"Spatial" / ... -> that suite's summary."""
+    return {SUFFIX[s.rsplit("_", 1)[-1]]: v for s, v in d["suites"].items() if s.rsplit("_", 1)[-1] in SUFFIX}
+
+
+def rates(d: dict) -> dict[str, tuple[float, float, float]]:
+    """Column -> (success, lo, hi) for the suites present and "Avg" when all four are."""
+    cols = columns(d)
+    out = {c: (s["success"], *s["ci95"]) for c, s in cols.items()}
+    if len(cols) == len(COLUMNS):
+        eps = [ep for s in cols.values() for t in s["tasks"] for ep in t["results"]]
+        out["Avg"] = (d["average"], *wilson(sum(ep["success"] for ep in eps), len(eps)))
+    return out
+
+
+def steps_per_episode(d: dict) -> float:
+    n = sum(s["episodes"] for s in d["suites"].values())
+    return sum(s["steps_per_episode"] * s["episodes"] for s in d["suites"].values()) / max(n, 1)
+
+
+def failure_counts(d: dict) -> dict[str, int]:
+    c = dict.fromkeys(FAILURES, 0)
+    for s in d["suites"].values():
+        for reason, n in s["failures"].items():
+            c[reason if reason in c else "other"] += n
+    return c
+
+
+def failure_fractions(d: dict) -> dict[str, float]:
+    c = failure_counts(d)
+    return {k: v / max(sum(c.values()), 1) for k, v in c.items()}
+
+
+def pct(x: float, digits: int = 0) -> str:
+    return f"{100 * x:.{digits}f}"
+
+
+def cell(r: tuple[float, float, float] | None) -> str:
+    return "not run" if r is None else f"{pct(r[0])} [{pct(r[1])}, {pct(r[2])}]"
+
+
+def code(s: str) -> str:
+    return "`" + s.replace("|", "\\|") + "`"
+
+
+def training(d: dict) -> str:
+    """The training budget of a row, from the checkpoint's recorded lfm.py train_config."""
+    ckpt = d["config"]["checkpoint"]
+    if ckpt is None:
+        return f"none (--policy {d['config']['eval'].get('policy', '?')})"
+    tc = ckpt.get("train_config")
+    if not tc:
+        return f"not recorded in {ckpt.get('path')}"
+    steps, done = tc.get("steps"), tc.get("step", tc.get("steps"))
+    parts = [f"preset {tc.get('preset')}", f"init {tc.get('init')}", "no latent" if tc.get("no_latent") else "latent",
+             f"{done} steps" + (f" of {steps} (cut short)" if done != steps else ""),
+             f"batch {tc.get('batch_size')}" + (f" x {tc['world_size']} ranks" if tc.get("world_size", 1) > 1 else ""),
+             f"seed {tc.get('seed')}"]
+    return ", ".join(parts + ([f"budget {tc['budget']}"] if tc.get("budget") else []))
+
+
+# ----------------------------------------------------------------------------- markdown
+def table(header: list[str], rows: list[list[str]]) -> list[str]:
+    line = lambda cells: "| " + " | ".join(cells) + " |"
+    return [line(header), "|" + "---|" * len(header), *map(line, rows), ""]
+
+
+def ablation_md(runs: list[Run]) -> list[str]:
+    rows = []
+    for r in runs:
+        if r.d is None:
+            rows.append([r.label, "not run", *[""] * 6])
+            continue
+        rt = rates(r.d)
+        eps = sum(s["episodes"] for s in r.d["suites"].values())
+        rows.append([r.label, *(cell(rt.get(c)) for c in (*COLUMNS, "Avg")), f"{steps_per_episode(r.d):.1f}", str(eps)])
+    return table(["variant", *COLUMNS, "Avg", "steps / episode", "episodes"], rows)
+
+
+def failures_md(runs: list[Run]) -> list[str]:
+    rows = []
+    for r in (r for r in runs if r.d):
+        c, f = failure_counts(r.d), failure_fractions(r.d)
+        eps = sum(s["episodes"] for s in r.d["suites"].values())
+        rows.append([r.label, f"{sum(c.values())} / {eps}", *(f"{pct(f[k])} % ({c[k]})" for k in FAILURES)])
+    return table(["variant", "failed / episodes", "wrong object grasped", "nothing grasped", "dropped", "other"], rows)
+
+
+def paper_md() -> list[str]:
+    fmt = lambda v, f="{:.1f}": "-" if v is None else f.format(v)
+    rows = [[VARIANTS[k], v[0], *(fmt(x) for x in v[1:6]), fmt(v[6], "{:.2f}")] for k, v in PAPER_LIBERO.items()]
+    return table(["variant", "paper's name", *COLUMNS, "Avg", "steps / episode"], rows)
+
+
+def claims_md(runs: list[Run]) -> list[str]:
+    got = {r.stem: rates(r.d).get("Avg") for r in runs if r.d}
+    lines = []
+    for a, b, what in CLAIMS:
+        paper = f"paper, LIBERO: {PAPER_LIBERO[a][5] - PAPER_LIBERO[b][5]:+.1f}"
+        if got.get(a) is None or got.get(b) is None:
+            lines.append(f"- {what} ({a} - {b}): not run ({paper})")
+            continue
+        (pa, la, ha), (pb, lb, hb) = got[a], got[b]
+        overlap = "intervals overlap" if la <= hb and lb <= ha else "intervals disjoint"
+        lines.append(f"- {what} ({a} - {b}): {100 * (pa - pb):+.1f} points average, "
+                     f"{cell(got[a])} vs {cell(got[b])}, {overlap} ({paper})")
+    bar = [r.stem for r in runs if r.d and r.d["config"]["checkpoint"] and "Avg" in rates(r.d)
+           and rates(r.d)["Avg"][0] >= 0.8 and min(v[0] for v in rates(r.d).values()) >= 0.6]
+    return [*lines, f"- issue 7's bar (average >= 80 %, every suite >= 60 %): met by {', '.join(bar) or 'no row'}", ""]
+
+
+def counts(correct: int, n: int, micro: float, macro: float) -> list[str]:
+    return [f"{correct}/{n}", f"{micro:.1f} %", f"{macro:.1f} %"]
+
+
+def per_class(n: int, correct: int) -> list[str]:
+    return [str(n), str(correct), f"{100 * correct / n:.1f} %" if n else "-"]
+
+
+def manifest_md(name: str, m: dict, untrained: str) -> list[str]:
+    """Scores and per-class accuracy of one manifest, ours beside the paper's ("-" where the paper has none)."""
+    paper = PAPER_CSD.get(name, {})
+    head = f"{name} manifest: ours {m['n']} frames, {len(m['model']['per_class'])} classes"
+    head += f"; paper {paper['model'][1]} frames, {len(paper['per_class'])} classes" if paper else "; not in the paper"
+    rows = [[label, *counts(m[k]["correct"], m[k]["n"], 100 * m[k]["micro"], 100 * m[k]["macro"]),
+             *(counts(*paper[k]) if paper else ["-"] * 3)]
+            for k, label in (("untrained", f"untrained ({untrained})"),
+                             ("majority", f"majority ({m['majority_label']})"), ("model", "CSD student"))]
+    ours, theirs = m["model"]["per_class"], paper.get("per_class", {})
+    labels = [*sorted(ours, key=lambda k: -ours[k]["n"]), *(k for k in theirs if k not in ours)]
+    classes = [[lab, *(per_class(ours[lab]["n"], ours[lab]["correct"]) if lab in ours else ["-"] * 3),
+                *(per_class(*theirs[lab]) if lab in theirs else ["-"] * 3)] for lab in labels]
+    return [head, "",
+            *table(["model / baseline", "correct", "micro", "macro", "paper: correct", "micro", "macro"], rows),
+            *table(["reference label", "samples", "correct", "accuracy", "paper: samples", "correct", "accuracy"],
+                   classes)]
+
+
+def csd_md(csd: list[tuple[Path, dict]], link) -> list[str]:
+    if not csd:
+        return ["CSD diagnostics: not run (`python csd.py --eval csd.ckpt --out results/csd/default`)", ""]
+    out = ["Paper: App. B, Qwen3-VL-4B labels on LIBERO episodes 80-99, SmolVLM2-256M after 10,000 CSD steps.", ""]
+    for path, res in csd:
+        out += [f"#### `{res['checkpoint']}` ({link(path)}; teacher {res.get('teacher', '?')})", ""]
+        for name, m in res["manifests"].items():
+            out += manifest_md(name, m, res.get("untrained_model", "?"))
+            png = path.parent / f"confusion_{name}.png"
+            out += [f"![confusion matrix, {name} manifest]({link(png)})", ""] if png.is_file() else []
+    return out
+
+
+def latent_md(latent: tuple[Path, dict] | None, link) -> list[str]:
+    if latent is None:
+        return ["Latent probe: not run (`python latent_probe.py` writes results/latent/latent.json)", ""]
+    path, d = latent
+    has = lambda k: isinstance(d.get(k), (int, float)) and not isinstance(d.get(k), bool)
+    line = (f"Linear probe predicting the operator style from the CVAE posterior means: held-out accuracy "
+            f"**{pct(d['probe_accuracy'], 1)} %** against chance {pct(d['chance'], 1)} %")
+    line += "".join(f", {what} {pct(d[k], 1)} %" for k, what in (("majority", "majority class"),
+                    ("state_only_accuracy", "the same probe on the state alone")) if has(k))
+    sizes = ", ".join(f"{k} {d[k]}" for k in ("n_train", "n_test") if has(k))
+    out = [line + (f" ({sizes})" if sizes else "") + f"; {link(path)}.", ""]
+    source = [f"checkpoint `{d['checkpoint']}`" if "checkpoint" in d else "", f"command {code(d['command'])}"
+              if "command" in d else ""]
+    out += [f"Source: {', '.join(x for x in source if x)}.", ""] if any(source) else []
+    png = path.parent / "latent.png"
+    return out + ([f"![latent means, 2-D projection by operator]({link(png)})", ""] if png.is_file() else [])
+
+
+def provenance_md(runs: list[Run], link) -> list[str]:
+    rows = []
+    for r in runs:
+        if r.d is None:
+            rows.append([r.label, "not run", "", "", ""])
+            continue
+        ev = r.d["config"]["eval"]
+        command = code(r.d["config"]["command"]) + f" ({ev.get('episodes_per_task')} ep/task, seed {ev.get('seed')})"
+        rows.append([r.label, link(r.path), command, training(r.d), f"{r.d['timing'].get('wall_s', 0) / 60:.1f} min"])
+    return table(["variant", "file", "evaluation command", "training (lfm.py train_config)", "eval wall time"], rows)
+
+
+def render(runs, csd, latent, results_dir: Path, base: Path) -> str:
+    """The results markdown; links relative to base (the folder of the file it goes into)."""
+    link = lambda p: Path(os.path.relpath(p, base)).as_posix()
+    return "\n".join([
+        f"<!-- generated by `python results.py` from {results_dir.as_posix()}/; edit the JSON, not this text -->", "",
+        "### Closed-loop success on the embedded tabletop suites", "",
+        "Success % [95 % Wilson interval]; 10 episodes per task unless the episodes column says otherwise.", "",
+        *ablation_md(runs), f"![success per suite and variant]({link(results_dir / 'success.png')})", "",
+        "### Why episodes fail (fractions of the failed episodes, all suites pooled)", "", *failures_md(runs),
+        "### Paper, LIBERO — a different benchmark (Tables 1 and 2)", "", *paper_md(),
+        "### Claims, embedded suite against the paper", "", *claims_md(runs),
+        "### CSD diagnostics (App. B) beside the paper's", "", *csd_md(csd, link),
+        "### Latent analysis (not in the paper)", "", *latent_md(latent, link),
+        "### How each row was produced", "", *provenance_md(runs, link)])
+
+
+# ----------------------------------------------------------------------------- figure
+def success_png(runs: list[Run], path: Path):
+    """Grouped bars: the four suites and Avg, one bar per run variant, 95 % Wilson intervals as error bars."""
+    from PIL import Image, ImageDraw, ImageFont
+    font = ImageFont.load_default(size=15)
+    img = Image.new("RGB", (FIG_W, FIG_H), "white")
+    d = ImageDraw.Draw(img)
+    ran = [(r, PALETTE[i % len(PALETTE)]) for i, r in enumerate(runs) if r.d]
+    left, right, top, bottom = 60, FIG_W - 270, 60, FIG_H - 60
+    y = lambda v: bottom - v * (bottom - top)
+    d.text((FIG_W / 2, 12), "Success per suite (error bars: 95 % Wilson interval)", fill="black", font=font,
+           anchor="mt")
+    for v in range(0, 101, 20):
+        d.line((left, y(v / 100), right, y(v / 100)), fill=(225, 225, 225))
+        d.text((left - 8, y(v / 100)), f"{v}", fill="black", font=font, anchor="rm")
+    d.text((8, top - 30), "success %", fill="black", font=font)
+    groups = [*COLUMNS, "Avg"]
+    gw = (right - left) / len(groups)
+    bw = 0.8 * gw / max(len(ran), 1)
+    for g, name in enumerate(groups):
+        d.text((left + (g + 0.5) * gw, bottom + 10), name, fill="black", font=font, anchor="mt")
+        for i, (r, color) in enumerate(ran):
+            v = rates(r.d).get(name)
+            if v is None:
+                continue
+            x0 = left + g * gw + 0.1 * gw + i * bw
+            d.rectangle((x0, y(v[0]), x0 + bw - 2, bottom), fill=color)
+            xc = x0 + bw / 2 - 1
+            d.line((xc, y(v[1]), xc, y(v[2])), fill="black", width=2)
+            for e in (v[1], v[2]):
+                d.line((xc - bw / 4, y(e), xc + bw / 4, y(e)), fill="black", width=2)
+    d.line((left, bottom, right, bottom), fill="black")
+    d.line((left, top, left, bottom), fill="black")
+    d.text(((left + right) / 2, bottom + 34), "suite", fill="black", font=font, anchor="mt")
+    for i, (r, color) in enumerate(ran):
+        d.rectangle((right + 20, top + 24 * i, right + 36, top + 24 * i + 16), fill=color)
+        d.text((right + 44, top + 24 * i), r.label[:30], fill="black", font=font)
+    if not ran:
+        d.text(((left + right) / 2, (top + bottom) / 2), "no results/sim/*.json yet", fill="black", font=font,
+               anchor="mm")
+    img.save(path)
+
+
+# ----------------------------------------------------------------------------- main
+def update_readme(path: Path, body: str) -> None:
+    text = path.read_text() if path.is_file() else ""
+    if BEGIN not in text or END not in text.split(BEGIN, 1)[1]:
+        print(f"{path}: no {BEGIN} ... {END} markers; README left untouched")
+        return
+    head, rest = text.split(BEGIN, 1)
+    path.write_text(f"{head}{BEGIN}\n{body}\n{END}{rest.split(END, 1)[1]}")
+    print(f"results block -> {path}")
+
+
+def main(argv: list[str] | None = None) -> str:
+    cfg = parse_args(argv)
+    root = Path(cfg.results)
+    runs, csd, latent = load_sim(root / "sim"), load_csd(root / "csd"), load_latent(root / "latent")
+    root.mkdir(parents=True, exist_ok=True)
+    success_png(runs, root / "success.png")
+    body = render(runs, csd, latent, root, root)
+    (root / "RESULTS.md").write_text("# Results\n\n" + body)
+    print(body)
+    print(f"tables -> {root / 'RESULTS.md'}, figure -> {root / 'success.png'}")
+    if cfg.readme:
+        readme = Path(cfg.readme)
+        update_readme(readme, render(runs, csd, latent, root, readme.parent))
+    return body
+
+
+def parse_args(argv: list[str] | None = None) -> ResultsConfig:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    helps = dict(re.findall(r"^    (\w+): [^#\n]*#\s*(.*)$", inspect.getsource(ResultsConfig), re.M))
+    for f in dataclasses.fields(ResultsConfig):
+        p.add_argument(f"--{f.name}", type=str, default=f.default, help=helps.get(f.name, "").replace("%", "%%"))
+    return ResultsConfig(**vars(p.parse_args(argv)))
+
+
+if __name__ == "__main__":
+    main()

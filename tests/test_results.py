@@ -1,0 +1,139 @@
+"""results.py: table numbers, "not run" rows, malformed files, the README block, the figure, failure fractions."""
+import dataclasses
+import json
+
+import pytest
+from PIL import Image
+
+import results
+import sim_eval
+
+REASONS = ("wrong_object", "nothing_grasped", "dropped", "timeout")  # timeout counts as "other"
+
+
+def sim_json(successes: dict[str, int], train_config: dict | None = None, n: int = 10) -> dict:
+    """What sim_eval.py --json writes for n episodes of task 0 per suite, built with sim_eval.summarize itself."""
+    suite = next(iter(successes)) if len(successes) == 1 else "tabletop_all"
+    cfg = sim_eval.EvalConfig(suite=suite, policy="model" if train_config else "random", episodes_per_task=n)
+    eps = [{"suite": s, "task_id": 0, "episode": e, "seed": e, "init_state": e, "steps": 100 + e, "success": e < k,
+            "reason": "none" if e < k else REASONS[e % len(REASONS)], "error": None}
+           for s, k in successes.items() for e in range(n)]
+    ckpt = {"path": "/x/lfm.ckpt", "model_config": {}, "train_config": train_config} if train_config else None
+    config = {"command": "sim_eval.py --ckpt lfm.ckpt --json results/sim/x.json", "eval": dataclasses.asdict(cfg),
+              "world_size": 1, "versions": {}, "checkpoint": ckpt}
+    out = sim_eval.summarize(cfg, eps, config, {"wall_s": 120.0})
+    sim_eval.validate_results(out)
+    return out
+
+
+ALL = {"tabletop_spatial": 3, "tabletop_object": 10, "tabletop_goal": 0, "tabletop_long": 5}
+TRAIN = {"preset": "tiny", "init": "csd.ckpt", "no_latent": True, "steps": 3000, "step": 1500, "batch_size": 32,
+         "seed": 0}
+
+
+def write(path, obj):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(obj if isinstance(obj, str) else json.dumps(obj))
+
+
+def row(md: str, label: str) -> list[str]:
+    line = next(line for line in md.splitlines() if line.startswith(f"| {label} |"))
+    return [c.strip() for c in line.strip("|").split("|")]
+
+
+@pytest.fixture
+def tree(tmp_path):
+    write(tmp_path / "results/sim/csd_only.json", sim_json(ALL, TRAIN))
+    write(tmp_path / "results/sim/expert.json", sim_json({s: 10 for s in ALL}))
+    write(tmp_path / "results/sim/reduced_csd3000_lfm1000.json", sim_json({"tabletop_spatial": 1}, TRAIN))
+    return tmp_path
+
+
+def test_ablation_table_numbers_and_not_run_rows(tree):
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])
+    assert row(md, "CSD w/o LFM")[1:8] == ["30 [11, 60]", "100 [72, 100]", "0 [0, 28]", "50 [24, 76]",
+                                           "45 [31, 60]", "104.5", "40"]  # Avg: mean 45 %, Wilson on 18/40 pooled
+    assert row(md, "scripted expert (anchor)")[5] == "100 [91, 100]"
+    for label in ("random policy (anchor)", "vanilla: no CSD, w/o LFM", "LFM only", "XS-VLA: CSD + LFM"):
+        assert row(md, label)[1] == "not run"
+    extra = row(md, "reduced_csd3000_lfm1000")  # an unknown stem comes after the known rows, one suite only
+    assert extra[1:6] == ["10 [2, 40]", "not run", "not run", "not run", "not run"]
+    assert md.index("| reduced_csd3000_lfm1000 |") > md.index("| XS-VLA: CSD + LFM |")
+    budget = row(md.split("How each row was produced")[1], "CSD w/o LFM")
+    assert "1500 steps of 3000 (cut short)" in budget[3] and "no latent" in budget[3] and "batch 32" in budget[3]
+    assert "not run (paper, LIBERO: +6.0)" in md  # csd_only - vanilla: vanilla missing
+    assert "82.8" in row(md.split("a different benchmark")[1], "vanilla: no CSD, w/o LFM")
+    assert (tree / "results/RESULTS.md").read_text() == "# Results\n\n" + md
+
+
+def test_failure_fractions_add_up(tree):
+    d = sim_json(ALL, TRAIN)
+    counts, fractions = results.failure_counts(d), results.failure_fractions(d)
+    assert sum(counts.values()) == 40 - 18 and sum(fractions.values()) == pytest.approx(1.0)
+    assert counts["other"] == sum(e % 4 == 3 for k in ALL.values() for e in range(k, 10))  # the timeouts
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])
+    cells = row(md.split("Why episodes fail")[1], "CSD w/o LFM")
+    assert cells[1] == "22 / 40" and sum(int(c.split("(")[1].rstrip(")")) for c in cells[2:]) == 22
+
+
+def test_malformed_files_are_one_line_naming_the_file(tree):
+    bad = tree / "results/sim/xsvla.json"
+    write(bad, "{not json")
+    with pytest.raises(SystemExit, match="xsvla.json: cannot read as JSON") as e:
+        results.main(["--results", str(tree / "results"), "--readme", ""])
+    assert "\n" not in str(e.value)
+    d = sim_json(ALL, TRAIN)
+    d["suites"]["tabletop_goal"]["failures"] = {}  # no longer counts every failed episode
+    write(bad, d)
+    with pytest.raises(SystemExit, match="xsvla.json: not a sim_eval.py results file"):
+        results.main(["--results", str(tree / "results"), "--readme", ""])
+    write(tree / "results/latent/latent.json", {"chance": 0.33})
+    bad.unlink()
+    with pytest.raises(SystemExit, match="latent.json: not a latent_probe.py results file"):
+        results.main(["--results", str(tree / "results"), "--readme", ""])
+
+
+def test_readme_block_replaced_rest_unchanged(tree, capsys):
+    readme = tree / "README.md"
+    head, tail = "# XS-VLA\n\nintro\n", "\n## After\n\noutro\n"
+    readme.write_text(f"{head}{results.BEGIN}\nold numbers\n{results.END}{tail}")
+    md = results.main(["--results", str(tree / "results"), "--readme", str(readme)])
+    text = readme.read_text()
+    assert text.startswith(head + results.BEGIN + "\n") and text.endswith(results.END + tail)
+    assert "old numbers" not in text and "| CSD w/o LFM | 30 [11, 60] |" in text
+    assert "(results/success.png)" in text and "(success.png)" in md  # links relative to each file
+    results.main(["--results", str(tree / "results"), "--readme", str(readme)])
+    assert readme.read_text() == text  # idempotent
+    readme.write_text("no markers here\n")
+    capsys.readouterr()
+    results.main(["--results", str(tree / "results"), "--readme", str(readme)])
+    assert readme.read_text() == "no markers here\n" and "README left untouched" in capsys.readouterr().out
+
+
+def test_figure_written_with_bars(tree):
+    results.main(["--results", str(tree / "results"), "--readme", ""])
+    img = Image.open(tree / "results/success.png").convert("RGB")
+    assert img.size == (results.FIG_W, results.FIG_H)
+    colors = {c for _, c in img.getcolors(maxcolors=1 << 20)}
+    runs = [r.stem for r in results.load_sim(tree / "results/sim") if r.d]
+    stems = [*results.VARIANTS, "reduced_csd3000_lfm1000"]
+    for stem in runs:  # every run variant's bar colour is drawn
+        assert results.PALETTE[stems.index(stem)] in colors
+
+
+def test_csd_and_latent_sections_beside_the_paper(tree):
+    score = lambda k, n: {"n": n, "correct": k, "micro": k / n, "macro": k / n,
+                          "per_class": {"center": {"n": n, "correct": k, "acc": k / n}}}
+    m = {"n": 500, "majority_label": "center", "model": score(189, 500), "majority": score(89, 500),
+         "untrained": score(0, 500)}
+    write(tree / "results/csd/default/results.json", {"checkpoint": "csd.ckpt", "untrained_model": "tiny",
+                                                       "manifests": {"natural": m}})
+    Image.new("RGB", (4, 4)).save(tree / "results/csd/default/confusion_natural.png")
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])
+    assert row(md, "CSD student") == ["CSD student", "189/500", "37.8 %", "37.8 %", "267/500", "53.4 %", "60.7 %"]
+    assert row(md, "center")[1:] == ["500", "189", "37.8 %", "195", "82", "42.1 %"]
+    assert row(md, "bottom center")[1:4] == ["-", "-", "-"]  # a class only the paper has
+    assert "(csd/default/confusion_natural.png)" in md and "Latent probe: not run" in md
+    write(tree / "results/latent/latent.json", {"probe_accuracy": 0.62, "chance": 1 / 3, "n_test": 90})
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])
+    assert "**62.0 %** against chance 33.3 %" in md and "n_test 90" in md
