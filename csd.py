@@ -55,6 +55,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -695,6 +696,10 @@ def curve_point(vlm, processor, ds, samples, cfg: CSDConfig, device, step: int, 
     return rec
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def train(cfg: CSDConfig) -> Path:
     rank, world, device = setup_distributed(cfg.device)
     if cfg.dataset == data.DEFAULT_DATASET and rank == 0:
@@ -718,41 +723,50 @@ def train(cfg: CSDConfig) -> Path:
     log_path = open_log(out, resume, start) if rank == 0 else None
     curve = curve_frames(cfg, ds, items, held) if rank == 0 else {}
     amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
-    t0, c0, step = time.time(), time.process_time(), start
+    t0, c0, step, done = time.time(), time.process_time(), start, start
     bar = tqdm(range(start, cfg.steps), desc="csd", unit="step", disable=rank > 0, initial=start, total=cfg.steps)
     postfix = {}
-    for step in bar:
-        for grp in opt.param_groups:
-            grp["lr"] = lr_at(step, cfg)
-        batch = {k: v.to(device) for k, v in train_batch(ds, items, weights, processor, cfg, step, rank).items()}
-        labels_t = batch.pop("labels")
-        torch.manual_seed(cfg.seed + step)  # dropout, if the student has any
-        with amp:
-            logits = net(**batch).logits  # (B, T, V)
-        loss = csd_loss(logits, labels_t, cfg.label_smoothing)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-        opt.step()
-        done = step + 1
-        if rank == 0 and (done % cfg.log_every == 0 or done == cfg.steps):
-            rec = {"step": done, "loss": round(loss.item(), 5), "grad_norm": round(gnorm.item(), 4),
-                   "lr": opt.param_groups[0]["lr"], "elapsed_s": round(time.time() - t0, 1),
-                   "cpu_s": round(time.process_time() - c0, 1)}  # process CPU time: honest on a shared machine
-            with open(log_path, "a") as f:
-                f.write(json.dumps(rec) + "\n")
-            postfix.update(loss=f"{rec['loss']:.4f}", gnorm=f"{rec['grad_norm']:.2f}", lr=f"{rec['lr']:.1e}")
-            bar.set_postfix(postfix)
-        smoke_over = cfg.smoke > 0 and time.time() - t0 > cfg.smoke
-        if curve and (done % cfg.eval_every == 0 or done == cfg.steps or smoke_over):
-            point = curve_point(vlm, processor, ds, curve, cfg, device, done, log_path)
-            postfix.update(heldout=f"{100 * point['heldout_micro']:.0f}%", train_acc=f"{100 * point['train_micro']:.0f}%")
-            bar.set_postfix(postfix)
-        if rank == 0 and (done % cfg.save_every == 0 or done == cfg.steps or smoke_over):
+    previous = signal.signal(signal.SIGTERM, _interrupt)  # a scheduler's preemption saves like Ctrl-C
+    try:
+        for step in bar:
+            for grp in opt.param_groups:
+                grp["lr"] = lr_at(step, cfg)
+            batch = {k: v.to(device) for k, v in train_batch(ds, items, weights, processor, cfg, step, rank).items()}
+            labels_t = batch.pop("labels")
+            torch.manual_seed(cfg.seed + step)  # dropout, if the student has any
+            with amp:
+                logits = net(**batch).logits  # (B, T, V)
+            loss = csd_loss(logits, labels_t, cfg.label_smoothing)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            done = step + 1
+            if rank == 0 and (done % cfg.log_every == 0 or done == cfg.steps):
+                rec = {"step": done, "loss": round(loss.item(), 5), "grad_norm": round(gnorm.item(), 4),
+                       "lr": opt.param_groups[0]["lr"], "elapsed_s": round(time.time() - t0, 1),
+                       "cpu_s": round(time.process_time() - c0, 1)}  # process CPU time: honest on a shared machine
+                with open(log_path, "a") as f:
+                    f.write(json.dumps(rec) + "\n")
+                postfix.update(loss=f"{rec['loss']:.4f}", gnorm=f"{rec['grad_norm']:.2f}", lr=f"{rec['lr']:.1e}")
+                bar.set_postfix(postfix)
+            smoke_over = cfg.smoke > 0 and time.time() - t0 > cfg.smoke
+            if curve and (done % cfg.eval_every == 0 or done == cfg.steps or smoke_over):
+                point = curve_point(vlm, processor, ds, curve, cfg, device, done, log_path)
+                postfix.update(heldout=f"{100 * point['heldout_micro']:.0f}%",
+                               train_acc=f"{100 * point['train_micro']:.0f}%")
+                bar.set_postfix(postfix)
+            if rank == 0 and (done % cfg.save_every == 0 or done == cfg.steps or smoke_over):
+                save_checkpoint(vlm, processor, out, cfg, done, opt, log_path)
+            if smoke_over:
+                print(f"--smoke {cfg.smoke:g}: stopped after {done} steps")
+                break
+    except KeyboardInterrupt:  # Ctrl-C / SIGTERM: keep every finished step, then stop
+        if rank == 0 and done > start:
             save_checkpoint(vlm, processor, out, cfg, done, opt, log_path)
-        if smoke_over:
-            print(f"--smoke {cfg.smoke:g}: stopped after {done} steps")
-            break
+        raise SystemExit(f"csd: interrupted after step {done}; saved to {out} (continue with --resume)")
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     if world > 1:
         torch.distributed.barrier()
     if rank == 0:

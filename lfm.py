@@ -16,6 +16,8 @@ that leans on z shows a gap, a collapsed latent shows none and a KL near 0.
     python lfm.py --init csd.ckpt --no_latent --out csd_fm.ckpt   # "w/o LFM": plain flow matching
     python lfm.py --resume                               # continue lfm.ckpt/ with the same data order
     python lfm.py --smoke                                # a few steps, seconds
+    python lfm.py --init csd.ckpt --budget 3h --out lfm_3h.ckpt   # 24,000 steps, about 3 h on the 2-core CPU
+    python lfm.py --out lfm.ckpt --diagnose              # held-out flow loss: posterior z, z = 0, z ~ N(0, I)
     torchrun --nproc_per_node 8 lfm.py --preset paper --dataset HuggingFaceVLA/libero --init csd.ckpt
 
 Choices where the paper is silent (named, with their source):
@@ -74,6 +76,9 @@ PRESETS = {  # training defaults per model preset; a flag overrides any of them
                   kl_weight=3e-3, kl_warmup_steps=PAPER_KL_WARMUP, eval_every=5000, eval_batches=8, save_every=10_000,
                   num_workers=4),
 }
+# Named training budgets (issue 7: "a named budget of at most 3 hours on this 2-core machine"): tiny preset only,
+# sized from its measured 2.3 steps/s at batch 32 with the machine otherwise idle. `default` is the preset's own.
+BUDGETS = {"default": {}, "1h": dict(steps=8000), "3h": dict(steps=24000)}
 SMOKE = dict(steps=4, batch_size=2, warmup_steps=2, eval_every=2, eval_batches=1, save_every=2, num_workers=0)
 
 
@@ -89,7 +94,8 @@ class TrainConfig:
     holdout_frac: float = 0.1  # last fraction of episodes held out for the z = 0 diagnostic (0: none)
     out: str = "lfm.ckpt"  # checkpoint folder (written atomically)
     metrics: str = ""  # metrics.jsonl path; "" = runs/<out name>/metrics.jsonl beside out
-    steps: int | None = None  # optimiser steps in total (schedule length); None = preset
+    budget: str = "default"  # named budget for the tiny preset on the 2-core CPU: default (3,000 steps) | 1h | 3h
+    steps: int | None = None  # optimiser steps in total (schedule length); None = the budget's, else the preset's
     stop_after: int = 0  # stop (and save) once this step is reached, as if interrupted; 0 = run to `steps`
     batch_size: int | None = None  # per process; None = preset
     lr: float | None = None  # peak learning rate; None = preset
@@ -109,6 +115,7 @@ class TrainConfig:
     dtype: str = "auto"  # auto | fp32 | bf16 (autocast); auto = bf16 on cuda and for paper on CPU, fp32 for tiny on CPU
     resume: bool = False  # continue from the checkpoint in --out (same data order)
     smoke: bool = False  # a few steps with tiny batches (seconds), for tests and quick checks
+    diagnose: bool = False  # no training: the held-out z diagnostic of --out's checkpoint, printed as one JSON line
 
     def __post_init__(self):
         if self.preset not in PRESETS:
@@ -122,7 +129,11 @@ class TrainConfig:
 
     def resolved(self) -> "TrainConfig":
         """Fill every None: an explicit flag wins, then --smoke's small budget, then the preset."""
-        defaults = {**PRESETS[self.preset], **(SMOKE if self.smoke else {})}
+        if self.budget not in BUDGETS:
+            raise ValueError(f"--budget {self.budget!r}: expected one of {', '.join(BUDGETS)}")
+        if self.budget != "default" and self.preset != "tiny":
+            raise ValueError(f"--budget {self.budget}: the named budgets are for --preset tiny on the CPU")
+        defaults = {**PRESETS[self.preset], **BUDGETS[self.budget], **(SMOKE if self.smoke else {})}
         cfg = dataclasses.replace(self, **{k: v for k, v in defaults.items() if getattr(self, k) is None})
         if cfg.kl_warmup_steps is None:  # tiny: the paper's warmup/length ratio, 10k/160k
             cfg.kl_warmup_steps = max(1, round(cfg.steps * PAPER_KL_WARMUP / PAPER_STEPS))
@@ -376,11 +387,13 @@ def param_counts(policy) -> str:
 # ----------------------------------------------------------------------------- the z = 0 diagnostic
 @torch.no_grad()
 def evaluate(policy, batches, n_batches: int, seed: int, autocast) -> dict:
-    """Held-out flow loss with the posterior z and with z = 0 (paired: the same tau and eps), and the action error
-    of sample_actions (z = 0, as deployed), in normalised units."""
+    """Held-out flow loss with the posterior z, with z = 0 and with z ~ N(0, I) (paired: the same tau and eps), and
+    the action error of sample_actions (z = 0, as deployed), in normalised units. z0_gap is z = 0 against the
+    posterior; zprior_gap is a prior sample against the posterior (no information about the chunk, but the norm
+    the decoder saw in training): a collapsed latent shows zprior_gap ~ 0 whatever z0_gap is."""
     was_training = policy.training
     policy.eval()
-    out = {"flow_loss_z": 0.0, "flow_loss_z0": 0.0, "kl": 0.0, "action_mse_z0": 0.0}
+    out = {"flow_loss_z": 0.0, "flow_loss_z0": 0.0, "flow_loss_zprior": 0.0, "kl": 0.0, "action_mse_z0": 0.0}
     with torch.random.fork_rng(devices=[]):
         for i, b in enumerate(batches):
             torch.manual_seed(seed + i)
@@ -390,13 +403,15 @@ def evaluate(policy, batches, n_batches: int, seed: int, autocast) -> dict:
             with autocast():
                 _, m = policy(b, kl_weight=0.0, noise=eps, tau=tau)
                 _, m0 = policy(b, kl_weight=0.0, noise=eps, tau=tau, z_mode="zero") if policy.cfg.use_latent else (0, m)
+                _, mp = policy(b, kl_weight=0.0, noise=eps, tau=tau, z_mode="prior") if policy.cfg.use_latent else (0, m)
                 pred = policy.sample_actions(b, noise=eps).float()
             keep = (~b["action_is_pad"]).unsqueeze(-1).float()  # (B, S, 1)
             err = ((pred - actions) ** 2 * keep).sum() / (keep.sum() * actions.shape[-1]).clamp(min=1)
-            for k, v in (("flow_loss_z", m["flow_loss"]), ("flow_loss_z0", m0["flow_loss"]), ("kl", m["kl"]),
-                         ("action_mse_z0", err)):
+            for k, v in (("flow_loss_z", m["flow_loss"]), ("flow_loss_z0", m0["flow_loss"]),
+                         ("flow_loss_zprior", mp["flow_loss"]), ("kl", m["kl"]), ("action_mse_z0", err)):
                 out[k] += float(v) / n_batches
     out["z0_gap"] = out["flow_loss_z0"] / max(out["flow_loss_z"], 1e-12) - 1.0
+    out["zprior_gap"] = out["flow_loss_zprior"] / max(out["flow_loss_z"], 1e-12) - 1.0
     policy.train(was_training)
     return out
 
@@ -504,7 +519,7 @@ class Trainer:
         split = "heldout" if self.cfg.holdout_frac > 0 else "train"
         self.log(fh, {"step": self.step, "eval_split": split, **{f"eval_{k}": v for k, v in ev.items()}})
         bar.write(f"step {self.step} eval ({split}): flow z {ev['flow_loss_z']:.4f}  z=0 {ev['flow_loss_z0']:.4f}  "
-                  f"gap {100 * ev['z0_gap']:+.1f}%  kl {ev['kl']:.3f}  action mse z=0 {ev['action_mse_z0']:.4f}")
+                  f"gap {100 * ev['z0_gap']:+.1f}% (prior z {100 * ev['zprior_gap']:+.1f}%)  kl {ev['kl']:.3f}  action mse z=0 {ev['action_mse_z0']:.4f}")
 
     def run(self, stop: int):
         cfg = self.cfg
@@ -622,6 +637,21 @@ def init_distributed(cfg: TrainConfig) -> tuple[int, int, torch.device]:
     return rank, world, device
 
 
+def diagnose(cfg: TrainConfig, overrides: dict) -> dict:
+    """`--diagnose`: the z diagnostic of evaluate() for an existing checkpoint, on the run's held-out frames."""
+    if not (Path(cfg.out) / TRAIN_STATE).is_file():
+        raise SystemExit(f"--diagnose: {cfg.out} is not an lfm.py checkpoint (no {TRAIN_STATE}); pass it with --out")
+    trainer = setup(cfg, overrides, 0, 1, resolve_device(cfg, 0))
+    held_ds, index_lists = trainer.eval_set
+    batches = (to_device(torch.utils.data.default_collate([held_ds[i] for i in idx]), trainer.policy, trainer.device)
+               for idx in index_lists)
+    ev = evaluate(trainer.policy, batches, len(index_lists), seed=12345, autocast=trainer.autocast)
+    res = {"checkpoint": cfg.out, "step": trainer.step, "split": "heldout" if cfg.holdout_frac > 0 else "train",
+           "frames": sum(len(i) for i in index_lists), **ev}
+    print(json.dumps(res))
+    return res
+
+
 def _interrupt(signum, frame):
     raise KeyboardInterrupt  # SIGTERM (torchrun passing on Ctrl-C, a scheduler's preemption) saves like Ctrl-C
 
@@ -632,6 +662,8 @@ def main(argv=None):
         cfg = cfg.resolved()
     except ValueError as e:
         raise SystemExit(f"lfm.py: {e}") from None
+    if cfg.diagnose:
+        return diagnose(dataclasses.replace(cfg, resume=True), overrides)
     rank, world, device = init_distributed(cfg)
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:

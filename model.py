@@ -495,7 +495,9 @@ class XSVLA(nn.Module):
 
     def forward(self, batch: dict, kl_weight: float | torch.Tensor = 0.0, noise=None, tau=None,
                 z_mode: str = "posterior"):
-        """-> (loss, metrics). z_mode: "posterior" (training) or "zero" (z = 0, the deployment latent)."""
+        """-> (loss, metrics). z_mode: "posterior" (training), "zero" (z = 0, the deployment latent) or "prior"
+        (z ~ N(0, I): a diagnostic -- a collapsed decoder trained on posterior samples has only ever seen z with
+        norm near sqrt(latent_dim), never near 0, so "prior" separates that typical-set effect from information)."""
         actions, is_pad = batch["actions"], batch["action_is_pad"]  # (B, S, A), (B, S)
         B = actions.shape[0]
         mu = kl = None
@@ -506,8 +508,10 @@ class XSVLA(nn.Module):
             kl = kl_divergence(mu, logvar)
         elif self.cfg.use_latent and z_mode == "zero":
             z = actions.new_zeros(B, self.cfg.latent_dim)
-        elif z_mode not in ("posterior", "zero"):
-            raise ValueError(f"z_mode must be 'posterior' or 'zero', got {z_mode!r}")
+        elif self.cfg.use_latent and z_mode == "prior":
+            z = torch.randn(B, self.cfg.latent_dim, device=actions.device, dtype=actions.dtype)
+        elif z_mode not in ("posterior", "zero", "prior"):
+            raise ValueError(f"z_mode must be 'posterior', 'zero' or 'prior', got {z_mode!r}")
         noise = torch.randn_like(actions) if noise is None else noise
         tau = sample_tau(B, self.cfg, actions.device) if tau is None else tau
         x_tau, u = interpolate(noise, actions, tau)

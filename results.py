@@ -13,7 +13,7 @@ a one-line message naming the file, before anything is written):
           csd_only.json    lfm.py --init csd.ckpt --no_latent
           xsvla.json       csd.py; lfm.py --init csd.ckpt                               the README pipeline
         Any other *.json (a reduced or longer budget, e.g. xsvla_3h.json) follows under its file stem.
-    results/csd/<name>/results.json   `python csd.py --eval CKPT --out results/csd/<name>` (csd_eval.py), with its
+    results/csd/<name>/results.json   `python csd.py --eval CKPT --eval_out results/csd/<name>` (csd_eval.py), with its
         confusion_{natural,balanced}.png beside it; "default" first.
     results/latent/latent.json        latent_probe.py: probe_accuracy, chance, majority, n_train, n_test
         [, state_only_accuracy, checkpoint, command], with latent.png beside it.
@@ -279,7 +279,7 @@ def manifest_md(name: str, m: dict, untrained: str) -> list[str]:
 
 def csd_md(csd: list[tuple[Path, dict]], link) -> list[str]:
     if not csd:
-        return ["CSD diagnostics: not run (`python csd.py --eval csd.ckpt --out results/csd/default`)", ""]
+        return ["CSD diagnostics: not run (`python csd.py --eval csd.ckpt --eval_out results/csd/default`)", ""]
     out = ["Paper: App. B, Qwen3-VL-4B labels on LIBERO episodes 80-99, SmolVLM2-256M after 10,000 CSD steps.", ""]
     for path, res in csd:
         out += [f"#### `{res['checkpoint']}` ({link(path)}; teacher {res.get('teacher', '?')})", ""]
@@ -297,11 +297,18 @@ def latent_md(latent: tuple[Path, dict] | None, link) -> list[str]:
     has = lambda k: isinstance(d.get(k), (int, float)) and not isinstance(d.get(k), bool)
     line = (f"Linear probe predicting the operator style from the CVAE posterior means: held-out accuracy "
             f"**{pct(d['probe_accuracy'], 1)} %** against chance {pct(d['chance'], 1)} %")
+    bal = d.get("balanced_accuracy")
+    if isinstance(bal, dict) and isinstance(bal.get("mu"), (int, float)):
+        line += f" (balanced over the styles {pct(bal['mu'], 1)} %)"
     line += "".join(f", {what} {pct(d[k], 1)} %" for k, what in (("majority", "majority class"),
-                    ("state_only_accuracy", "the same probe on the state alone")) if has(k))
+        ("state_only_accuracy", "the same probe on the state alone"),
+        ("actions_only_accuracy", "on the action chunk alone")) if has(k))
     sizes = ", ".join(f"{k} {d[k]}" for k in ("n_train", "n_test") if has(k))
     out = [line + (f" ({sizes})" if sizes else "") + f"; {link(path)}.", ""]
-    source = [f"checkpoint `{d['checkpoint']}`" if "checkpoint" in d else "", f"command {code(d['command'])}"
+    ck = d.get("checkpoint")
+    ck = (f"`{Path(ck['path']).name}` at step {ck.get('step', '?')} (kl_weight {ck.get('kl_weight', '?')})"
+          if isinstance(ck, dict) and "path" in ck else f"`{ck}`")
+    source = [f"checkpoint {ck}" if "checkpoint" in d else "", f"command {code(d['command'])}"
               if "command" in d else ""]
     out += [f"Source: {', '.join(x for x in source if x)}.", ""] if any(source) else []
     png = path.parent / "latent.png"

@@ -231,6 +231,24 @@ def trained(tiny_ds, tmp_path_factory):
     return out
 
 
+def test_ctrl_c_saves_the_finished_steps_and_resume_matches_straight(tiny_ds, trained, tmp_path, monkeypatch):
+    calls, real = [], csd.csd_loss
+
+    def interrupted_on_third(*a, **k):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+    monkeypatch.setattr(csd, "csd_loss", interrupted_on_third)
+    out = tmp_path / "c.ckpt"
+    with pytest.raises(SystemExit, match="interrupted after step 2"):
+        csd.main(_flags(tiny_ds, out, 4, "--save_every", "100"))  # no scheduled save before the interrupt
+    assert json.loads((out / "csd_config.json").read_text())["step"] == 2
+    monkeypatch.setattr(csd, "csd_loss", real)
+    csd.main(_flags(tiny_ds, out, 4, "--resume", "true"))
+    np.testing.assert_allclose(_losses(out), _losses(trained), rtol=1e-4)
+
+
 def test_two_steps_then_resume_matches_four_straight(tiny_ds, trained, tmp_path):
     csd.main(_flags(tiny_ds, tmp_path / "b.ckpt", 4, "--smoke", "1e-9"))  # stops after 1 step
     assert len(_losses(tmp_path / "b.ckpt")) == 1

@@ -75,6 +75,17 @@ def test_schedules_exact():
     assert lfm.TrainConfig(preset="paper").resolved().kl_warmup_steps == 10_000
 
 
+def test_named_budgets_set_steps_and_the_kl_warmup():
+    cfg = lfm.TrainConfig(budget="3h").resolved()
+    assert (cfg.steps, cfg.kl_warmup_steps, cfg.budget) == (24000, 1500, "3h")  # warmup keeps 10k / 160k
+    assert lfm.TrainConfig(budget="3h", steps=10).resolved().steps == 10  # an explicit flag wins
+    assert lfm.TrainConfig().resolved().steps == lfm.PRESETS["tiny"]["steps"]
+    with pytest.raises(ValueError, match="--budget"):
+        lfm.TrainConfig(budget="2h").resolved()
+    with pytest.raises(ValueError, match="--preset tiny"):
+        lfm.TrainConfig(budget="3h", preset="paper").resolved()
+
+
 def test_sampler_is_a_pure_function_of_seed_step_rank():
     a = lfm.StepBatchSampler(20, 3, seed=1, start=0, stop=6)
     b = lfm.StepBatchSampler(20, 3, seed=1, start=4, stop=6)
@@ -109,6 +120,20 @@ def test_smoke_writes_loadable_checkpoint_and_composes_the_loss(dataset, straigh
                           image_size=policy.cfg.image_size), batch_size=2)))
     b = lfm.to_device(batch, policy, torch.device("cpu"))
     assert policy.sample_actions(b).shape == (2, policy.cfg.chunk_size, 7)
+
+
+def test_diagnose_reports_the_paired_z_losses_without_training(dataset, straight, capsys):
+    before = (straight / "model.safetensors").read_bytes()
+    res = run(dataset, straight, "--diagnose")
+    assert res["step"] == 4 and res["split"] == "heldout" and res["frames"] > 0
+    for k in ("flow_loss_z", "flow_loss_z0", "flow_loss_zprior"):
+        assert math.isfinite(res[k]) and res[k] > 0
+    assert res["flow_loss_zprior"] != res["flow_loss_z0"]  # a prior sample is not z = 0
+    assert math.isclose(res["zprior_gap"], res["flow_loss_zprior"] / res["flow_loss_z"] - 1, rel_tol=1e-9)
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["step"] == 4
+    assert (straight / "model.safetensors").read_bytes() == before  # nothing trained or written
+    with pytest.raises(SystemExit, match="not an lfm.py checkpoint"):
+        run(dataset, straight.parent / "missing.ckpt", "--diagnose")
 
 
 def test_no_latent_loss_is_the_flow_loss(dataset, tmp_path):
