@@ -280,8 +280,10 @@ def to_device(items: dict, policy, device) -> dict:
 
 def _worker_init(_):
     torch.set_num_threads(1)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the main process's to handle (it saves)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # Ctrl-C and SIGTERM are the main process's to handle (it saves, then shuts the workers down): a signal sent to
+    # the whole group (Ctrl-C, `pkill -f lfm.py`, a scheduler) must not kill a worker first and crash the step.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def make_loader(ds, sampler, workers: int, device) -> torch.utils.data.DataLoader:

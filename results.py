@@ -44,6 +44,7 @@ import inspect
 import json
 import os
 import re
+import statistics
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -227,6 +228,22 @@ def failures_md(runs: list[Run]) -> list[str]:
     return table(["variant", "failed / episodes", "wrong object grasped", "nothing grasped", "dropped", "other"], rows)
 
 
+def approach_md(runs: list[Run]) -> list[str]:
+    """Where the gripper went first (sim_eval's tabletop approach analysis), for the rows that recorded it."""
+    rows = []
+    for r in (r for r in runs if r.d and all(s.get("approach") for s in r.d["suites"].values())):
+        a = [s["approach"] for s in r.d["suites"].values()]
+        n = sum(x[k] for x in a for k in ("target", "other", "none"))
+        cms = [ep["target_cm"] for s in r.d["suites"].values() for t in s["tasks"] for ep in t["results"]
+               if ep.get("target_cm") is not None]
+        med = f"{statistics.median(cms):.1f}" if cms else "n/a"
+        rows.append([r.label, *(f"{pct(sum(x[k] for x in a) / n)} %" for k in ("target", "other", "none")), med])
+    if not rows:
+        return ["No results file records the approach analysis yet (re-run sim_eval.py on a checkpoint to record it).", ""]
+    return table(["variant", "reached the named object first", "reached another object first", "reached none",
+                  "median closest approach to the named object (cm)"], rows)
+
+
 def paper_md() -> list[str]:
     fmt = lambda v, f="{:.1f}": "-" if v is None else f.format(v)
     rows = [[VARIANTS[k], v[0], *(fmt(x) for x in v[1:6]), fmt(v[6], "{:.2f}")] for k, v in PAPER_LIBERO.items()]
@@ -336,6 +353,10 @@ def render(runs, csd, latent, results_dir: Path, base: Path) -> str:
         "Success % [95 % Wilson interval]; 10 episodes per task unless the episodes column says otherwise.", "",
         *ablation_md(runs), f"![success per suite and variant]({link(results_dir / 'success.png')})", "",
         "### Why episodes fail (fractions of the failed episodes, all suites pooled)", "", *failures_md(runs),
+        "### Where the gripper went first (grounding: was the named object the first one approached?)", "",
+        "An object counts as reached when the gripper is within 3 cm of its center horizontally (7 cm for push "
+        "tasks) and lowered below pregrasp height; the closest approach is measured while lowered.", "",
+        *approach_md(runs),
         "### Paper, LIBERO — a different benchmark (Tables 1 and 2)", "", *paper_md(),
         "### Claims, embedded suite against the paper", "", *claims_md(runs),
         "### CSD diagnostics (App. B) beside the paper's", "", *csd_md(csd, link),

@@ -27,6 +27,12 @@ Protocol (choices where the paper is silent, with their source):
   rebuilt. An exception inside the policy is a bug and stops the run.
 - Failure reasons: tabletop env.failure_reason() ("wrong_object", "nothing_grasped", "dropped", "other");
   LIBERO has no such analysis: "timeout".
+- Approach (tabletop only; issue 7's grounding question): per episode env.approach() -- which object the gripper
+  reached first ("target" = the first sub-task's object, "other", "none") and its closest approach to the target
+  in cm; per suite the counts and the median. LIBERO episodes record null.
+- --demo_layouts DATASET (tabletop only): episode e of a task replays the layout of that task's e-th recorded
+  demonstration in DATASET (its first episodes, inside lfm.py's training split) instead of init state e: does the
+  policy solve the layouts it was trained on? (init_state is then -1 in the records.)
 - Parallel: --workers W processes (spawn), each with its own simulators and policy and torch.set_num_threads(1);
   under torchrun the episode list is sharded over ranks (gloo) and gathered with all_gather_object. Every episode
   is a pure function of (suite, task, episode, seed), so results are identical for any W or world size.
@@ -38,7 +44,9 @@ Results JSON (--json, default runs/sim_eval/<suite>_<policy>.json; RESULTS_SCHEM
                         "tasks": [{"task_id": int, "instruction": str, "success": float,
                                    "steps_per_episode": float, "episodes": int,
                                    "results": [{"episode": int, "seed": int, "init_state": int, "steps": int,
-                                                "success": bool, "reason": str, "error": str | null}]}]}},
+                                                "success": bool, "reason": str, "error": str | null,
+                                                "reached": str | null, "target_cm": float | null}]}]}},
+                        "approach": null | {"target": int, "other": int, "none": int, "median_target_cm": float}}},
      "average": float,                       # mean of the suites' success rates (the paper's "Avg.")
      "config": {"command": str, "eval": {...flags...}, "world_size": int, "versions": {...},
                 "checkpoint": null | {"path": str, "model_config": {...}, "train_config": {...} | null}},
@@ -99,6 +107,7 @@ class EvalConfig:
     device: str = "auto"  # auto | cpu | cuda
     video_dir: str = ""  # one MP4 per episode and a contact sheet PNG per suite go here
     json: str = ""  # results path (default runs/sim_eval/<suite>_<policy>.json)
+    demo_layouts: str = ""  # LeRobot dataset folder: replay its recorded layouts per task (training-layout check)
     fault_episode: str = ""  # test hook "suite/task/episode[:nan]": make that episode's simulator fail at step 3
     quiet: bool = False  # no progress bar
 
@@ -114,6 +123,8 @@ class EvalConfig:
         for name in ("threads", "n_action_steps", "num_steps", "max_steps", "render_size", "settle_steps"):
             if getattr(self, name) < 0:
                 raise SystemExit(f"--{name} must be >= 0, got {getattr(self, name)}")
+        if self.demo_layouts and not self.suite.startswith("tabletop"):
+            raise SystemExit("--demo_layouts: recorded layouts exist for tabletop_* suites only")
         if self.device not in ("auto", "cpu", "cuda"):
             raise SystemExit(f"--device {self.device!r}: expected auto, cpu or cuda")
 
@@ -323,9 +334,30 @@ class FaultyEnv:
         return out
 
 
+def demo_seeds(path: str, episodes_per_task: int) -> dict:
+    """{(suite, task_id): [layout seed of each of its first episodes_per_task recordings]} from a tabletop dataset."""
+    try:
+        meta = data.LeRobotDataset(path).episodes
+    except Exception as e:
+        raise SystemExit(f"--demo_layouts {path}: cannot read a LeRobot dataset there ({type(e).__name__}: {e})")
+    if not meta or "seed" not in meta[0]:
+        raise SystemExit(f"--demo_layouts {path}: its episodes record no 'seed' (not a tabletop recording)")
+    n_train = len(data.split_episodes(len(meta), 0.1)[0])  # lfm.py's default split
+    out, late = {}, 0
+    for ep in meta:  # sorted by episode_index
+        seeds = out.setdefault((ep["suite"], ep["task_id"]), [])
+        if len(seeds) < episodes_per_task:
+            seeds.append(int(ep["seed"]))
+            late += ep["episode_index"] >= n_train
+    if late:
+        print(f"--demo_layouts: note: {late} of the chosen recordings lie in lfm.py's default held-out 10 %",
+              file=sys.stderr)
+    return out
+
+
 def make_jobs(cfg: EvalConfig) -> list[dict]:
     """Every episode of the run in (suite, task, episode) order, with its init state and seed."""
-    jobs = []
+    jobs, layouts = [], demo_seeds(cfg.demo_layouts, cfg.episodes_per_task) if cfg.demo_layouts else None
     for s in expand_suites(cfg.suite):
         n_tasks = len(task_names(s))
         ids = [int(t) for t in cfg.tasks.split(",") if t.strip().isdigit()] if cfg.tasks else list(range(n_tasks))
@@ -333,6 +365,13 @@ def make_jobs(cfg: EvalConfig) -> list[dict]:
             raise SystemExit(f"--tasks {cfg.tasks}: task ids must be in [0, {n_tasks}) for {s}")
         jobs += [{"suite": s, "task_id": t, "episode": e, "init_state": (cfg.seed + e) % 50,
                   "seed": episode_seed(cfg.seed, s, t, e)} for t in ids for e in range(cfg.episodes_per_task)]
+    if layouts is not None:
+        for j in jobs:
+            seeds = layouts.get((j["suite"], j["task_id"]), [])
+            if len(seeds) < cfg.episodes_per_task:
+                raise SystemExit(f"--demo_layouts {cfg.demo_layouts}: {j['suite']} task {j['task_id']} has "
+                                 f"{len(seeds)} recordings, fewer than --episodes_per_task {cfg.episodes_per_task}")
+            j.update(init_state=-1, layout_seed=seeds[j["episode"]])
     return jobs
 
 
@@ -379,14 +418,18 @@ def run_job(job: dict) -> dict:
     """One episode -> its result record (+ private timing / thumbnail fields starting with '_')."""
     cfg, policy = _W["cfg"], _W["policy"]
     s, t, e = job["suite"], job["task_id"], job["episode"]
-    res = {**job, "steps": 0, "success": False, "reason": "other", "error": None, "_policy_s": 0.0, "_sim_s": 0.0}
+    res = {**job, "steps": 0, "success": False, "reason": "other", "error": None, "reached": None, "target_cm": None,
+           "_policy_s": 0.0, "_sim_s": 0.0}
     t0 = time.perf_counter()
     try:
         env = _get_env(s, t)
         fault = cfg.fault_episode.split(":")
         if fault[0] == f"{s}/{t}/{e}":
             env = FaultyEnv(env, fault[1] if len(fault) > 1 else "error")
-        obs, _ = env.reset(seed=job["seed"], options={"init_state": job["init_state"]})
+        if "layout_seed" in job:  # --demo_layouts: the recorded demonstration's layout
+            obs, _ = env.reset(seed=job["layout_seed"])
+        else:
+            obs, _ = env.reset(seed=job["seed"], options={"init_state": job["init_state"]})
     except Exception as ex:  # simulator build / reset failure
         _drop_env()
         return {**res, "reason": "sim_error", "error": _error(ex), "_sim_s": time.perf_counter() - t0}
@@ -395,6 +438,8 @@ def run_job(job: dict) -> dict:
         if cfg.video_dir else None
     policy.reset(env, job["seed"])
     obs = rollout(env, policy, obs, min(step_limit(s), cfg.max_steps or 10**9), res, video)
+    if hasattr(env, "approach"):  # tabletop: where the gripper went (grounding)
+        res.update(env.approach())
     if video:
         res["_thumb"] = video.close(obs, res["success"], res["reason"], res["steps"])
     return res
@@ -504,10 +549,11 @@ def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
 NUM, NULLSTR = (int, float), (str, type(None))
 EPISODE_SCHEMA = {"episode": int, "seed": int, "init_state": int, "steps": int, "success": bool, "reason": str,
                   "error": NULLSTR}
+EPISODE_OPTIONAL = {"reached": NULLSTR, "target_cm": (int, float, type(None))}  # tabletop approach (newer files)
 TASK_SCHEMA = {"task_id": int, "instruction": str, "success": NUM, "steps_per_episode": NUM, "episodes": int,
                "results": [EPISODE_SCHEMA]}
 SUITE_SCHEMA = {"success": NUM, "ci95": [NUM], "steps_per_episode": NUM, "episodes": int, "failures": {str: int},
-                "tasks": [TASK_SCHEMA]}
+                "tasks": [TASK_SCHEMA]}  # optional "approach": null | {...} (newer files)
 RESULTS_SCHEMA = {"suites": {str: SUITE_SCHEMA}, "average": NUM, "timing": dict,
                   "config": {"command": str, "eval": dict, "world_size": int, "versions": dict,
                              "checkpoint": (dict, type(None))}}
@@ -523,14 +569,23 @@ def summarize(cfg: EvalConfig, results: list[dict], config: dict, timing: dict) 
             tasks.append({"task_id": t, "instruction": names[t], "episodes": len(tr),
                           "success": sum(r["success"] for r in tr) / len(tr),
                           "steps_per_episode": sum(r["steps"] for r in tr) / len(tr),
-                          "results": [{k: r[k] for k in EPISODE_SCHEMA} for r in tr]})
+                          "results": [{k: r[k] for k in (*EPISODE_SCHEMA, *EPISODE_OPTIONAL) if k in r} for r in tr]})
         k = sum(r["success"] for r in rs)
         suites[s] = {"success": k / len(rs), "ci95": list(wilson(k, len(rs))), "episodes": len(rs),
                      "steps_per_episode": sum(r["steps"] for r in rs) / len(rs),
                      "failures": dict(sorted(Counter(r["reason"] for r in rs if not r["success"]).items())),
-                     "tasks": tasks}
+                     "tasks": tasks, "approach": approach_summary(rs)}
     average = sum(v["success"] for v in suites.values()) / len(suites)
     return {"suites": suites, "average": average, "config": config, "timing": timing}
+
+
+def approach_summary(rs: list[dict]) -> dict | None:
+    """Counts of the first object reached and the median closest approach to the target (tabletop only)."""
+    if not rs or any(r.get("reached") is None for r in rs):
+        return None
+    cms = [r["target_cm"] for r in rs if r["target_cm"] is not None]
+    out = {k: sum(r["reached"] == k for r in rs) for k in ("target", "other", "none")}
+    return {**out, "median_target_cm": float(np.median(cms)) if cms else None}
 
 
 def check_schema(value, schema, where: str = "results"):
@@ -566,6 +621,13 @@ def validate_results(d: dict) -> None:
             raise ValueError(f"results.suites.{name}.ci95: {s['ci95']} does not bracket success {s['success']}")
         if sum(s["failures"].values()) != len(eps) - k:
             raise ValueError(f"results.suites.{name}.failures: does not count every failed episode")
+        for i, ep in enumerate(eps):
+            check_schema({k: v for k, v in ep.items() if k in EPISODE_OPTIONAL},
+                         {k: t for k, t in EPISODE_OPTIONAL.items() if k in ep}, f"results.suites.{name} episode {i}")
+        a = s.get("approach")
+        if a is not None and (not isinstance(a, dict) or sum(a.get(k, -1) for k in ("target", "other", "none"))
+                              != len(eps)):
+            raise ValueError(f"results.suites.{name}.approach: does not count every episode")
     if d["suites"] and abs(d["average"] - sum(s["success"] for s in d["suites"].values()) / len(d["suites"])) > 1e-9:
         raise ValueError("results.average: not the mean of the suites' success rates")
 
@@ -583,6 +645,10 @@ def format_table(d: dict) -> str:
                          f"{t['instruction']}")
         fails = ", ".join(f"{k} {v}" for k, v in s["failures"].items()) or "none"
         lines.append(f"  failures by reason: {fails}")
+        if s.get("approach"):
+            a, cm = s["approach"], s["approach"]["median_target_cm"]
+            lines.append(f"  first object reached: target {a['target']}, other {a['other']}, none {a['none']}; "
+                         f"median closest approach to the target " + ("n/a" if cm is None else f"{cm:.1f} cm"))
     tm = d["timing"]
     lines.append(f"\naverage success over {len(d['suites'])} suite(s): {d['average']:.3f}   "
                  f"wall {tm['wall_s']:.0f} s (policy {tm['policy_s']:.0f} s, simulator {tm['sim_s']:.0f} s, "

@@ -63,6 +63,8 @@ HOME = np.array([0.0, 0.12, 0.3])
 COLORS = {"red": (0.9, 0.08, 0.08), "green": (0.1, 0.75, 0.15), "blue": (0.1, 0.25, 0.95),
           "yellow": (0.95, 0.85, 0.1), "magenta": (0.85, 0.1, 0.8), "cyan": (0.1, 0.85, 0.9)}
 EXPERT_STYLES = ("left_low_fast", "right_mid", "top_high_slow")
+REACH_XY, REACH_PUSH, REACH_Z = 0.03, HALF + 0.025, 2 * HALF + 0.035  # approach analysis: eef within 3 cm of the
+# object center (7 cm for push tasks: the expert pushes from behind), below pregrasp height above its base
 STEP_LIMITS = {"tabletop_spatial": 250, "tabletop_object": 250, "tabletop_goal": 250, "tabletop_long": 500}
 
 
@@ -365,6 +367,7 @@ class TabletopEnv(gymnasium.Env):
         self.init_pos = {n: d.xpos[self.body[n]].copy() for n in self.names}
         self.steps, self.subtask, self.first_lifted, self.first_touched = 0, 0, None, None
         self.held_target, self._success = False, False
+        self.first_reached, self.closest_target = None, np.inf
         return self._obs(), self._info()
 
     def step(self, action):
@@ -488,10 +491,35 @@ class TabletopEnv(gymnasium.Env):
             self.first_lifted, self.first_touched, self.held_target = None, None, False
         if self.first_touched is None and touching:
             self.first_touched = next(iter(touching))
+        self._track_approach()
         held = self.grasped()
         if held is not None and self.data.xpos[self.body[held]][2] > HALF + 0.025:
             self.first_lifted = self.first_lifted or held
             self.held_target = self.held_target or held == self.target_name()
+
+    def _track_approach(self):
+        """Where the gripper went, for the grounding analysis: the first object whose center came within REACH_XY
+        of the eef (horizontally; REACH_PUSH for push tasks) while the eef was below REACH_Z above its base, and the
+        closest horizontal approach to the first sub-task's object while that low. Judged on current positions."""
+        (kind, first, _), eef = self.task.subtasks[0], self.data.qpos[:3]
+        reach = REACH_PUSH if kind == "push" else REACH_XY
+        for n in self.names:
+            p = self.data.xpos[self.body[n]]
+            if eef[2] - p[2] + HALF > REACH_Z:
+                continue
+            dist = float(np.linalg.norm(eef[:2] - p[:2]))
+            if n == first:
+                self.closest_target = min(self.closest_target, dist)
+            if self.first_reached is None and dist < reach:
+                self.first_reached = n
+
+    def approach(self):
+        """{"reached": "target" | "other" | "none", "target_cm": closest approach to the first sub-task's object in
+        cm (null if the eef never came low)}: did the arm go to the named object first (grounding)?"""
+        first = self.task.subtasks[0][1]
+        reached = "none" if self.first_reached is None else "target" if self.first_reached == first else "other"
+        cm = None if not np.isfinite(self.closest_target) else round(100 * self.closest_target, 2)
+        return {"reached": reached, "target_cm": cm}
 
     def failure_reason(self):
         """'none' on success; else the first thing that went wrong, judged on the current sub-task's target."""

@@ -13,6 +13,7 @@ import data
 import latent_probe as lp
 import lfm
 import model
+from synthetic import write_random_dataset
 
 STYLES = ("left_low_fast", "right_mid", "top_high_slow")
 TASKS = ["pick up the red cube and place it on the plate", "put the blue cylinder in the bowl"]
@@ -22,19 +23,7 @@ N_EPISODES, T = 12, 14
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> str:
     """12 episodes x 14 frames of 32 px frames, styles rotating as the recorder's (episode % 3)."""
-    root = tmp_path_factory.mktemp("ds") / "tiny_demos"
-    rng = np.random.default_rng(0)
-    writer = data.DatasetWriter(root, data.tabletop_features(32))
-    for ep in range(N_EPISODES):
-        frames = {data.LIBERO_IMAGE_KEYS[0]: rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8),
-                  data.LIBERO_IMAGE_KEYS[1]: rng.integers(0, 255, (T, 32, 32, 3), dtype=np.uint8),
-                  data.STATE_KEY: rng.normal(size=(T, 8)).astype(np.float32),
-                  data.ACTION_KEY: np.clip(rng.normal(size=(T, 7)), -1, 1).astype(np.float32),
-                  data.TARGET_CENTER_KEY: rng.uniform(0, 1000, (T, 2)).astype(np.float32),
-                  data.TARGET_VISIBLE_KEY: np.ones(T, bool)}
-        writer.add_episode(frames, TASKS[ep % 2], operator_id=ep % 3, operator_style=STYLES[ep % 3])
-    writer.close()
-    return str(root)
+    return write_random_dataset(tmp_path_factory.mktemp("ds") / "tiny_demos", N_EPISODES, T, TASKS, STYLES)
 
 
 def smoke(dataset, out, *flags) -> Path:

@@ -14,6 +14,7 @@ import torch
 import data
 import lfm
 import model
+from synthetic import write_random_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = ["pick up the red cube and place it on the plate", "put the blue cylinder in the bowl"]
@@ -22,20 +23,7 @@ TASKS = ["pick up the red cube and place it on the plate", "put the blue cylinde
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> str:
     """4 episodes x 12 frames of 32 px frames written with data.DatasetWriter (no simulator needed)."""
-    root = tmp_path_factory.mktemp("ds") / "tiny_demos"
-    rng = np.random.default_rng(0)
-    writer = data.DatasetWriter(root, data.tabletop_features(32))
-    for ep in range(4):
-        t = 12
-        frames = {data.LIBERO_IMAGE_KEYS[0]: rng.integers(0, 255, (t, 32, 32, 3), dtype=np.uint8),
-                  data.LIBERO_IMAGE_KEYS[1]: rng.integers(0, 255, (t, 32, 32, 3), dtype=np.uint8),
-                  data.STATE_KEY: rng.normal(size=(t, 8)).astype(np.float32),
-                  data.ACTION_KEY: np.clip(rng.normal(size=(t, 7)), -1, 1).astype(np.float32),
-                  data.TARGET_CENTER_KEY: rng.uniform(0, 1000, (t, 2)).astype(np.float32),
-                  data.TARGET_VISIBLE_KEY: np.ones(t, bool)}
-        writer.add_episode(frames, TASKS[ep % 2], operator_id=ep % 3)
-    writer.close()
-    return str(root)
+    return write_random_dataset(tmp_path_factory.mktemp("ds") / "tiny_demos", 4, 12, TASKS)
 
 
 @pytest.fixture(scope="module")
@@ -231,19 +219,25 @@ def test_torchrun_two_processes_gloo(dataset, tmp_path):
 
 
 @pytest.mark.slow
-def test_real_sigint_with_workers_saves(dataset, tmp_path):
-    """A real Ctrl-C (SIGINT to the process group's leader) while DataLoader workers run: saved, exit code 130."""
+@pytest.mark.parametrize("group_sigterm", [False, True])
+def test_real_signal_with_workers_saves(dataset, tmp_path, group_sigterm):
+    """A real Ctrl-C (SIGINT to the leader) or a SIGTERM to the whole process group (`pkill -f lfm.py`, a
+    scheduler), DataLoader workers included, while they run: saved, exit code 130."""
     import signal
     import time
     out = tmp_path / "sig.ckpt"
     cmd = [sys.executable, str(ROOT / "lfm.py"), "--smoke", "--dataset", dataset, "--out", str(out), "--steps", "1000",
            "--num_workers", "2", "--save_every", "10000", "--eval_every", "10000"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=group_sigterm)
     log = tmp_path / "runs" / "sig" / "metrics.jsonl"
     deadline = time.time() + 200
     while time.time() < deadline and (not log.exists() or len(log.read_text().splitlines()) < 2):
         time.sleep(0.5)
-    proc.send_signal(signal.SIGINT)
+    if group_sigterm:
+        os.killpg(proc.pid, signal.SIGTERM)
+    else:
+        proc.send_signal(signal.SIGINT)
     text, _ = proc.communicate(timeout=120)
     assert proc.returncode == 130, text[-2000:]
     step = torch.load(out / lfm.TRAIN_STATE, weights_only=True)["step"]

@@ -11,13 +11,17 @@ import sim_eval
 REASONS = ("wrong_object", "nothing_grasped", "dropped", "timeout")  # timeout counts as "other"
 
 
-def sim_json(successes: dict[str, int], train_config: dict | None = None, n: int = 10) -> dict:
+def sim_json(successes: dict[str, int], train_config: dict | None = None, n: int = 10, approach: bool = False) -> dict:
     """What sim_eval.py --json writes for n episodes of task 0 per suite, built with sim_eval.summarize itself."""
     suite = next(iter(successes)) if len(successes) == 1 else "tabletop_all"
     cfg = sim_eval.EvalConfig(suite=suite, policy="model" if train_config else "random", episodes_per_task=n)
     eps = [{"suite": s, "task_id": 0, "episode": e, "seed": e, "init_state": e, "steps": 100 + e, "success": e < k,
             "reason": "none" if e < k else REASONS[e % len(REASONS)], "error": None}
            for s, k in successes.items() for e in range(n)]
+    if approach:  # a newer file: successes reached the target; failures alternate other / none
+        for ep in eps:
+            ep["reached"] = "target" if ep["success"] else ("other", "none")[ep["episode"] % 2]
+            ep["target_cm"] = None if ep["reached"] == "none" else float(ep["episode"])
     ckpt = {"path": "/x/lfm.ckpt", "model_config": {}, "train_config": train_config} if train_config else None
     config = {"command": "sim_eval.py --ckpt lfm.ckpt --json results/sim/x.json", "eval": dataclasses.asdict(cfg),
               "world_size": 1, "versions": {}, "checkpoint": ckpt}
@@ -64,6 +68,21 @@ def test_ablation_table_numbers_and_not_run_rows(tree):
     assert "not run (paper, LIBERO: +6.0)" in md  # csd_only - vanilla: vanilla missing
     assert "82.8" in row(md.split("a different benchmark")[1], "vanilla: no CSD, w/o LFM")
     assert (tree / "results/RESULTS.md").read_text() == "# Results\n\n" + md
+
+
+def test_approach_table_only_for_files_that_record_it(tree):
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])
+    assert "No results file records the approach analysis yet" in md  # old files still load
+    write(tree / "results/sim/xsvla.json", sim_json(ALL, TRAIN, approach=True))
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])
+    cells = row(md.split("Where the gripper went first")[1], "XS-VLA: CSD + LFM")
+    # 18 of 40 succeed (target); of the 22 failures, odd episodes "none", even "other"
+    other = sum(e % 2 == 0 for k in ALL.values() for e in range(k, 10))
+    assert cells[1:4] == [f"{100 * 18 / 40:.0f} %", f"{100 * other / 40:.0f} %", f"{100 * (22 - other) / 40:.0f} %"]
+    d = sim_json(ALL, TRAIN, approach=True)
+    d["suites"]["tabletop_goal"]["approach"]["none"] += 1
+    with pytest.raises(ValueError, match="approach: does not count every episode"):
+        sim_eval.validate_results(d)
 
 
 def test_failure_fractions_add_up(tree):

@@ -65,6 +65,26 @@ def test_expert_scores_high_and_results_validate(tmp_path):
             sim_eval.validate_results(bad)
 
 
+def test_demo_layouts_replay_the_recorded_layouts(tmp_path):
+    ds = str(data.record(str(tmp_path / "demos"), suite="tabletop_goal", episodes_per_task=2, workers=0, image_size=16))
+    out = run(tmp_path, "--policy", "expert", "--suite", "tabletop_goal", "--tasks", "3", "--episodes_per_task", "2",
+              "--demo_layouts", str(ds))
+    s = out["suites"]["tabletop_goal"]
+    assert s["success"] == 1.0 and s["approach"] == {"target": 2, "other": 0, "none": 0, "median_target_cm": 0.0}
+    assert [ep["init_state"] for ep in episodes(out)] == [-1, -1]
+    recorded = data.LeRobotDataset(ds)
+    env = tabletop.make_env("tabletop_goal", 3, render=False)
+    for ep in (m for m in recorded.episodes if m["task_id"] == 3):  # the job's layout is the recording's
+        env.reset(seed=int(ep["seed"]))
+        frame = recorded[ep["dataset_from_index"]]
+        assert np.allclose(env.state(), np.asarray(frame[data.STATE_KEY]), atol=1e-5)
+    with pytest.raises(SystemExit, match="fewer than --episodes_per_task"):
+        run(tmp_path, "--policy", "expert", "--suite", "tabletop_goal", "--tasks", "3", "--episodes_per_task", "3",
+            "--demo_layouts", str(ds))
+    with pytest.raises(SystemExit, match="cannot read"):
+        run(tmp_path, "--policy", "expert", "--suite", "tabletop_goal", "--demo_layouts", str(tmp_path / "none"))
+
+
 def test_random_policy_scores_near_zero(tmp_path):
     out = run(tmp_path, "--policy", "random", "--suite", "tabletop_all", "--episodes_per_task", "1", "--workers", "2")
     assert all(s["success"] <= 0.1 for s in out["suites"].values()), {k: s["success"] for k, s in out["suites"].items()}

@@ -98,6 +98,20 @@ def test_failure_reasons_wrong_object_and_dropped():
     assert not info["success"] and env.failure_reason() == "dropped"
 
 
+def test_approach_names_the_object_reached_first():
+    env = T.make_env("tabletop_object", 0, render=False)  # "put the red cube in the basket"
+    env.reset(options={"init_state": 2})
+    assert env.approach() == {"reached": "none", "target_cm": None}  # the gripper starts high
+    expert = T.ScriptedExpert(1, seed=0)
+    expert.reset(env)
+    run(env, expert.act)
+    assert env.approach()["reached"] == "target" and env.approach()["target_cm"] < 1.0
+    env.reset(options={"init_state": 2})
+    expert.reset(env, subtasks=[("in", "red_cylinder", "basket")])  # an operator who picks the distractor
+    run(env, expert.act)
+    assert env.approach()["reached"] == "other" and env.approach()["target_cm"] > 3.0
+
+
 def test_averaged_styles_fail():
     """Multimodality: the per-step mean of the three styles' actions loses >= 30 points against every style."""
     per_style, averaged = np.zeros(3), []
