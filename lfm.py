@@ -16,7 +16,7 @@ that leans on z shows a gap, a collapsed latent shows none and a KL near 0.
     python lfm.py --init csd.ckpt --no_latent --out csd_fm.ckpt   # "w/o LFM": plain flow matching
     python lfm.py --resume                               # continue lfm.ckpt/ with the same data order
     python lfm.py --smoke                                # a few steps, seconds
-    python lfm.py --init csd.ckpt --budget 3h --out lfm_3h.ckpt   # 24,000 steps, about 3 h on the 2-core CPU
+    python lfm.py --init csd.ckpt --budget 3h --out lfm_3h.ckpt   # 16,000 steps, at most about 3 h on the 2-core CPU
     python lfm.py --out lfm.ckpt --diagnose              # held-out flow loss: posterior z, z = 0, z ~ N(0, I)
     torchrun --nproc_per_node 8 lfm.py --preset paper --dataset HuggingFaceVLA/libero --init csd.ckpt
 
@@ -77,8 +77,9 @@ PRESETS = {  # training defaults per model preset; a flag overrides any of them
                   num_workers=4),
 }
 # Named training budgets (issue 7: "a named budget of at most 3 hours on this 2-core machine"): tiny preset only,
-# sized from its measured 2.3 steps/s at batch 32 with the machine otherwise idle. `default` is the preset's own.
-BUDGETS = {"default": {}, "1h": dict(steps=8000), "3h": dict(steps=24000)}
+# sized at 1.5 steps/s (batch 32, 1 thread + 1 loader worker), the low end measured alone: 1.5-2.5 steps/s with the
+# latent across sessions, 2.0 without it, 1.1-1.2 when an evaluation shared the CPU. `default` is the preset's own.
+BUDGETS = {"default": {}, "1h": dict(steps=5000), "3h": dict(steps=16000)}
 SMOKE = dict(steps=4, batch_size=2, warmup_steps=2, eval_every=2, eval_batches=1, save_every=2, num_workers=0)
 
 

@@ -65,7 +65,7 @@ def test_schedules_exact():
 
 def test_named_budgets_set_steps_and_the_kl_warmup():
     cfg = lfm.TrainConfig(budget="3h").resolved()
-    assert (cfg.steps, cfg.kl_warmup_steps, cfg.budget) == (24000, 1500, "3h")  # warmup keeps 10k / 160k
+    assert (cfg.steps, cfg.kl_warmup_steps, cfg.budget) == (16000, 1000, "3h")  # warmup keeps 10k / 160k
     assert lfm.TrainConfig(budget="3h", steps=10).resolved().steps == 10  # an explicit flag wins
     assert lfm.TrainConfig().resolved().steps == lfm.PRESETS["tiny"]["steps"]
     with pytest.raises(ValueError, match="--budget"):
