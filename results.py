@@ -48,7 +48,7 @@ import statistics
 from dataclasses import dataclass
 from pathlib import Path
 
-from sim_eval import NUM, check_schema, validate_results, wilson
+from sim_eval import NUM, REACHED, check_schema, validate_results, wilson
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 VARIANTS = {  # file stem -> row label: the anchors, then the paper's ablation order (Table 2)
@@ -233,11 +233,11 @@ def approach_md(runs: list[Run]) -> list[str]:
     rows = []
     for r in (r for r in runs if r.d and all(s.get("approach") for s in r.d["suites"].values())):
         a = [s["approach"] for s in r.d["suites"].values()]
-        n = sum(x[k] for x in a for k in ("target", "other", "none"))
+        n = sum(x[k] for x in a for k in REACHED)
         cms = [ep["target_cm"] for s in r.d["suites"].values() for t in s["tasks"] for ep in t["results"]
                if ep.get("target_cm") is not None]
         med = f"{statistics.median(cms):.1f}" if cms else "n/a"
-        rows.append([r.label, *(f"{pct(sum(x[k] for x in a) / n)} %" for k in ("target", "other", "none")), med])
+        rows.append([r.label, *(f"{pct(sum(x[k] for x in a) / n)} %" for k in REACHED), med])
     if not rows:
         return ["No results file records the approach analysis yet (re-run sim_eval.py on a checkpoint to record it).", ""]
     return table(["variant", "reached the named object first", "reached another object first", "reached none",

@@ -549,6 +549,7 @@ def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
 NUM, NULLSTR = (int, float), (str, type(None))
 EPISODE_SCHEMA = {"episode": int, "seed": int, "init_state": int, "steps": int, "success": bool, "reason": str,
                   "error": NULLSTR}
+REACHED = ("target", "other", "none")  # env.approach()["reached"] values, in table order
 EPISODE_OPTIONAL = {"reached": NULLSTR, "target_cm": (int, float, type(None))}  # tabletop approach (newer files)
 TASK_SCHEMA = {"task_id": int, "instruction": str, "success": NUM, "steps_per_episode": NUM, "episodes": int,
                "results": [EPISODE_SCHEMA]}
@@ -584,7 +585,7 @@ def approach_summary(rs: list[dict]) -> dict | None:
     if not rs or any(r.get("reached") is None for r in rs):
         return None
     cms = [r["target_cm"] for r in rs if r["target_cm"] is not None]
-    out = {k: sum(r["reached"] == k for r in rs) for k in ("target", "other", "none")}
+    out = {k: sum(r["reached"] == k for r in rs) for k in REACHED}
     return {**out, "median_target_cm": float(np.median(cms)) if cms else None}
 
 
@@ -625,7 +626,7 @@ def validate_results(d: dict) -> None:
             check_schema({k: v for k, v in ep.items() if k in EPISODE_OPTIONAL},
                          {k: t for k, t in EPISODE_OPTIONAL.items() if k in ep}, f"results.suites.{name} episode {i}")
         a = s.get("approach")
-        if a is not None and (not isinstance(a, dict) or sum(a.get(k, -1) for k in ("target", "other", "none"))
+        if a is not None and (not isinstance(a, dict) or sum(a.get(k, -1) for k in REACHED)
                               != len(eps)):
             raise ValueError(f"results.suites.{name}.approach: does not count every episode")
     if d["suites"] and abs(d["average"] - sum(s["success"] for s in d["suites"].values()) / len(d["suites"])) > 1e-9:
