@@ -1,4 +1,4 @@
-"""csd.py: quantisation, flip table, sampling weights, label-token loss, parsers, the Qwen3-VL teacher path on a
+"""csd.py and teacher.py: quantisation, flip table, sampling weights, label-token loss, parsers, the Qwen3-VL teacher path on a
 tiny random model, a 2-step run that resumes, the learning curve (eval does not disturb training); csd_eval.py: `csd.py --eval` on a tiny dataset."""
 import json
 from collections import Counter
@@ -10,6 +10,7 @@ import torch
 import csd
 import csd_eval
 import data
+import teacher
 
 
 # ----------------------------------------------------------------------------- fixtures
@@ -47,25 +48,25 @@ def student():
 def test_quantize_grid_boundaries():
     col = {0: 0, 333: 0, 334: 1, 667: 1, 668: 2, 1000: 2}
     for v, q in col.items():
-        assert csd.quantize(v, 500) == csd.LABELS[3 + q]  # middle row, column q
-        assert csd.quantize(500, v) == csd.LABELS[3 * q + 1]  # center column, row q
-    assert csd.quantize(0, 0) == "top left" and csd.quantize(1000, 1000) == "bottom right"
-    assert csd.quantize(500, 500) == "center" and csd.LABELS[4] == "center"
-    assert csd.LABELS == ("top left", "top center", "top right", "middle left", "center", "middle right",
+        assert teacher.quantize(v, 500) == teacher.LABELS[3 + q]  # middle row, column q
+        assert teacher.quantize(500, v) == teacher.LABELS[3 * q + 1]  # center column, row q
+    assert teacher.quantize(0, 0) == "top left" and teacher.quantize(1000, 1000) == "bottom right"
+    assert teacher.quantize(500, 500) == "center" and teacher.LABELS[4] == "center"
+    assert teacher.LABELS == ("top left", "top center", "top right", "middle left", "center", "middle right",
                           "bottom left", "bottom center", "bottom right")
-    for lab in csd.LABELS:
-        assert csd.quantize(*csd.cell_center(lab)) == lab
+    for lab in teacher.LABELS:
+        assert teacher.quantize(*teacher.cell_center(lab)) == lab
     with pytest.raises(ValueError):
-        csd.quantize(-1, 500)
+        teacher.quantize(-1, 500)
 
 
 def test_flip_table():
     expect = {"top left": "top right", "middle left": "middle right", "bottom left": "bottom right",
               "top center": "top center", "center": "center", "bottom center": "bottom center"}
     for a, b in expect.items():
-        assert csd.flip_label(a) == b and csd.flip_label(b) == a
+        assert teacher.flip_label(a) == b and teacher.flip_label(b) == a
     with pytest.raises(ValueError):
-        csd.flip_label("left")
+        teacher.flip_label("left")
     img = np.zeros((4, 6, 3), np.uint8)
     img[:, 0] = 255  # a bright left column
     instr = "pick up the cube left of the plate and place it on the right plate"
@@ -87,17 +88,17 @@ def test_sampling_weights_sqrt_inverse_frequency_capped_at_10():
 
 # ----------------------------------------------------------------------------- parsers
 def test_parse_teacher_output_tolerant_of_form_strict_about_meaning():
-    ok = csd.parse_teacher_output('```json\n{"x": 512, "y": "250", "confidence": 0.9}\n```')
+    ok = teacher.parse_teacher_output('```json\n{"x": 512, "y": "250", "confidence": 0.9}\n```')
     assert ok == {"x": 512.0, "y": 250.0, "confidence": 0.9}
-    assert csd.parse_teacher_output('The object is here: {"x": 1000, "y": 0, "confidence": 1} done.')["x"] == 1000
-    assert csd.parse_teacher_output('{"point_2d": [10, 20], "confidence": 0.7}')["y"] == 20
+    assert teacher.parse_teacher_output('The object is here: {"x": 1000, "y": 0, "confidence": 1} done.')["x"] == 1000
+    assert teacher.parse_teacher_output('{"point_2d": [10, 20], "confidence": 0.7}')["y"] == 20
     reasons = Counter()
     bad = ["", "top left", '{"x": 10, "y": 20}', '{"x": 1001, "y": 5, "confidence": 0.9}',
            '{"x": -1, "y": 5, "confidence": 0.9}', '{"x": 5, "y": 5, "confidence": 1.5}',
            '{"x": NaN, "y": 5, "confidence": 0.9}', '{"x": "abc", "y": 5, "confidence": 0.9}',
            '{"x": true, "y": 5, "confidence": 0.9}', '{"x": 5, "y": 5, "confidence": Infinity}', "{x: 5, y: 5}"]
     for text in bad:
-        assert csd.parse_teacher_output(text, reasons) is None, text
+        assert teacher.parse_teacher_output(text, reasons) is None, text
     assert sum(reasons.values()) == len(bad)
     assert reasons["no_json"] == 3 and reasons["xy_out_of_range"] == 2 and reasons["not_a_number"] == 4
 
@@ -162,7 +163,7 @@ def _tiny_qwen(folder):
                "<|image_pad|>", "<|video_pad|>"]
     tok = Tokenizer(models.BPE())
     tok.pre_tokenizer, tok.decoder = pre_tokenizers.ByteLevel(add_prefix_space=False), decoders.ByteLevel()
-    tok.train_from_iterator(['{"x": 500, "y": 250, "confidence": 0.9}', csd.TEACHER_PROMPT], trainers.BpeTrainer(
+    tok.train_from_iterator(['{"x": 500, "y": 250, "confidence": 0.9}', teacher.TEACHER_PROMPT], trainers.BpeTrainer(
         vocab_size=300, special_tokens=special, initial_alphabet=pre_tokenizers.ByteLevel.alphabet()))
     template = ("{% for m in messages %}<|im_start|>{{ m['role'] }}\n{% for c in m['content'] %}"
                 "{% if c['type'] == 'image' %}<|vision_start|><|image_pad|><|vision_end|>{% else %}{{ c['text'] }}"
@@ -190,20 +191,20 @@ def _tiny_qwen(folder):
 
 
 def test_qwen_teacher_tiny_end_to_end(tiny_ds, tmp_path):
-    teacher = csd.load_qwen_teacher(str(_tiny_qwen(tmp_path / "qwen")), torch.device("cpu"), batch_size=4)
+    qwen = teacher.load_qwen_teacher(str(_tiny_qwen(tmp_path / "qwen")), torch.device("cpu"), batch_size=4)
     ds = data.LeRobotDataset(tiny_ds)
-    prompt = teacher.prompt("pick up the red cube")
+    prompt = qwen.prompt("pick up the red cube")
     assert "<|image_pad|>" in prompt and "pick up the red cube" in prompt and prompt.endswith("assistant\n")
-    texts = teacher.generate([ds.image(data.LIBERO_IMAGE_KEYS[0], i) for i in range(3)], [ds.tasks[0]] * 3)
-    assert len(texts) == 3 and texts == teacher.generate([ds.image(data.LIBERO_IMAGE_KEYS[0], i) for i in range(3)],
+    texts = qwen.generate([ds.image(data.LIBERO_IMAGE_KEYS[0], i) for i in range(3)], [ds.tasks[0]] * 3)
+    assert len(texts) == 3 and texts == qwen.generate([ds.image(data.LIBERO_IMAGE_KEYS[0], i) for i in range(3)],
                                                          [ds.tasks[0]] * 3)  # greedy: deterministic
     canned = iter(['{"x": 900, "y": 100, "confidence": 0.8}', '{"x": 10, "y": 10, "confidence": 0.2}', "garbage"] * 10)
-    teacher.generate = lambda images, instr: [next(canned) for _ in images]  # what a real teacher might print
+    qwen.generate = lambda images, instr: [next(canned) for _ in images]  # what a real teacher might print
     store = data.LabelStore(tmp_path / "labels.parquet")
-    csd.label_frames(ds, teacher, np.arange(6), store, data.LIBERO_IMAGE_KEYS[0])
+    teacher.label_frames(ds, qwen, np.arange(6), store, data.LIBERO_IMAGE_KEYS[0])
     rows = [store.get(0, f) for f in range(6)]
     assert [r["label"] for r in rows] == ["top right", None, None] * 2  # c >= 0.5 kept, low c and garbage rejected
-    assert rows[0]["teacher"] == "qwen" and teacher.reasons["no_json"] == 2
+    assert rows[0]["teacher"] == "qwen" and qwen.reasons["no_json"] == 2
     reloaded = data.LabelStore(tmp_path / "labels.parquet").load()
     assert len(reloaded) == 6 and reloaded.get(0, 0)["x"] == 900
 
