@@ -1,4 +1,4 @@
-"""LeRobot datasets for XS-VLA: record, read, normalise, chunk, and the CSD data helpers.
+"""LeRobot datasets for XS-VLA: write, read, normalise, chunk, and the CSD data helpers (recording: record.py).
 
 Implements the data side of the paper: the demonstrations both stages train on (Method
 §Stage 2, App. A.2: action chunks A_t = a_{t:t+k} with padded actions past an episode's end
@@ -21,19 +21,13 @@ are flagged in action_is_pad (SmolVLA/lerobot); normalisation is mean/std with s
 ImageTransforms defaults; the held-out episodes are the last 20 % (recorded episodes cycle
 through the tasks, so every task is in both parts).
 
-    python data.py record --suite all --episodes_per_task 10 --out demos/tabletop --workers 2
     python data.py inspect demos/tabletop          # also a hub id, e.g. HuggingFaceVLA/libero
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import io
 import json
-import multiprocessing as mp
-import shutil
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -42,7 +36,6 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import torch
 from PIL import Image, ImageEnhance
-from tqdm import tqdm
 
 DEFAULT_DATASET = "demos/tabletop"  # relative to the current dir; the embedded dataset (gitignored)
 LIBERO_IMAGE_KEYS = ("observation.images.image", "observation.images.image2")  # agentview, wrist
@@ -637,159 +630,28 @@ class LabelStore:
         return len(self.rows)
 
 
-# ----------------------------------------------------------------------------- recording
-@dataclass
-class RecordConfig:
-    out: str = DEFAULT_DATASET  # output dataset folder (must not exist)
-    suite: str = "all"  # a tabletop suite name or "all"
-    episodes_per_task: int = DEFAULT_EPISODES_PER_TASK  # demonstrations attempted per task
-    seed: int = 0  # base demonstration seed (tabletop keeps these layouts off the 50 eval init states)
-    workers: int = 2  # worker processes, each with its own environments (0: in this process)
-    image_size: int = 128  # camera resolution (square)
-
-    def __post_init__(self):
-        if self.episodes_per_task < 1:
-            raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
-        if self.image_size < 16:
-            raise ValueError(f"image_size must be >= 16, got {self.image_size}")
-
-
-_ENVS: dict = {}  # per worker process: (suite, task_id, image_size) -> env
-
-
-def close_envs(envs) -> None:
-    """Free environments' renderers now (an EGL context freed at interpreter exit prints errors)."""
-    for env in list(envs):
-        env.close()
-        renderer = getattr(env, "renderer", None)
-        if renderer is not None:
-            renderer.close()
-            env.renderer = None
-
-
-def _record_one(job: dict) -> dict:
-    """Run one scripted demonstration; frames hold PNG bytes (encoded here, in the worker)."""
-    import tabletop
-    key = (job["suite"], job["task_id"], job["image_size"])
-    if key not in _ENVS:
-        _ENVS[key] = tabletop.make_env(job["suite"], job["task_id"], image_size=job["image_size"])
-    env = _ENVS[key]
-    expert = tabletop.ScriptedExpert(job["style"], seed=job["seed"])
-    obs, info = env.reset(seed=job["seed"])
-    expert.reset(env)
-    cols = {k: [] for k in (*LIBERO_IMAGE_KEYS, STATE_KEY, ACTION_KEY, TARGET_CENTER_KEY, TARGET_VISIBLE_KEY)}
-    success = False
-    for _ in range(env.max_episode_steps):
-        action = np.asarray(expert.act(env), np.float32)
-        cols[LIBERO_IMAGE_KEYS[0]].append(encode_png(obs["agentview_image"]))
-        cols[LIBERO_IMAGE_KEYS[1]].append(encode_png(obs["wrist_image"]))
-        cols[STATE_KEY].append(np.asarray(obs["state"], np.float32))
-        cols[ACTION_KEY].append(action)
-        cols[TARGET_CENTER_KEY].append(np.asarray(info["target_center"], np.float32))
-        cols[TARGET_VISIBLE_KEY].append(bool(info["target_visible"]))
-        obs, _, terminated, truncated, info = env.step(action)
-        if info["success"]:
-            success = True
-            break
-        if terminated or truncated:
-            break
-    frames = {k: (v if k in LIBERO_IMAGE_KEYS else np.stack(v)) for k, v in cols.items()}
-    return {**job, "success": success, "task": env.instruction, "frames": frames}
-
-
-def record_jobs(cfg: RecordConfig) -> list[dict]:
-    """Episodes in recording order: repetition-major, so every task recurs every 40 episodes
-    and the held-out tail of split_episodes covers every task; styles rotate across both."""
-    import tabletop
-    suites = list(tabletop.SUITES) if cfg.suite == "all" else [cfg.suite]
-    bad = [s for s in suites if s not in tabletop.SUITES]
-    if bad:
-        raise SystemExit(f"--suite {bad[0]}: unknown (expected 'all' or one of {', '.join(tabletop.SUITES)})")
-    tasks = [(s, t) for s in suites for t in range(len(tabletop.SUITES[s]))]
-    jobs = []
-    for rep in range(cfg.episodes_per_task):
-        for pos, (s, t) in enumerate(tasks):
-            jobs.append({"suite": s, "task_id": t, "style": (rep + pos) % len(tabletop.EXPERT_STYLES),
-                         "seed": cfg.seed * 1_000_000 + len(jobs), "image_size": cfg.image_size})
-    return jobs
-
-
-def record(out: str = DEFAULT_DATASET, suite: str = "all", episodes_per_task: int = DEFAULT_EPISODES_PER_TASK,
-           seed: int = 0, workers: int = 2, image_size: int = 128) -> Path:
-    """Record scripted multi-style demonstrations into a LeRobot v3.0 dataset; keep successes only."""
-    import tabletop
-    cfg = RecordConfig(out, suite, episodes_per_task, seed, workers, image_size)
-    out_path = Path(cfg.out)
-    if (out_path / "meta/info.json").exists():
-        raise SystemExit(f"--out {out_path}: a dataset is already there (delete it or choose another folder)")
-    jobs = record_jobs(cfg)
-    tmp = out_path.with_name(out_path.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    writer = DatasetWriter(tmp, tabletop_features(cfg.image_size), fps=FPS)
-    discarded, t0 = 0, time.time()
-    pool = mp.get_context("spawn").Pool(cfg.workers) if cfg.workers > 0 else None
-    try:
-        results = pool.imap(_record_one, jobs) if pool else map(_record_one, jobs)
-        bar = tqdm(results, total=len(jobs), desc="record", unit="ep")
-        for r in bar:
-            if not r["success"]:
-                discarded += 1
-            else:
-                writer.add_episode(r["frames"], r["task"], suite=r["suite"], task_id=r["task_id"], seed=r["seed"],
-                                   operator_id=r["style"], operator_style=tabletop.EXPERT_STYLES[r["style"]])
-            bar.set_postfix(kept=len(writer.episodes), discarded=discarded, frames=writer.num_frames)
-    finally:
-        if pool:
-            pool.terminate()
-        else:
-            close_envs(_ENVS.values())
-            _ENVS.clear()
-    if not writer.episodes:
-        raise SystemExit(f"record: all {len(jobs)} demonstrations failed; nothing written")
-    writer.close()
-    info_path = tmp / "meta/info.json"
-    info = json.loads(info_path.read_text())
-    info["tabletop"] = {**dataclasses.asdict(cfg), "attempted": len(jobs), "discarded": discarded}
-    info_path.write_text(json.dumps(info, indent=4))
-    if out_path.exists():
-        shutil.rmtree(out_path)
-    tmp.rename(out_path)
-    size = sum(f.stat().st_size for f in out_path.rglob("*") if f.is_file()) / 2**20
-    print(f"recorded {len(writer.episodes)} episodes, {writer.num_frames} frames -> {out_path} "
-          f"({size:.1f} MiB, {time.time() - t0:.0f} s); discarded {discarded} failed demonstrations")
-    return out_path
-
-
+# ----------------------------------------------------------------------------- the embedded dataset
 def ensure_embedded_dataset(path: str | Path = DEFAULT_DATASET) -> Path:
-    """The embedded tabletop dataset at path, recorded with the defaults if it is missing."""
+    """The embedded tabletop dataset at path, recorded with the defaults (record.py) if it is missing."""
     path = Path(path)
     if (path / "meta/info.json").exists():
         return path
     print(f"embedded dataset {path} is missing: recording it with the defaults (a few minutes)")
-    return record(str(path))
-
-
-def _add_flags(parser: argparse.ArgumentParser, cls):
-    for f in dataclasses.fields(cls):
-        parser.add_argument(f"--{f.name}", type=type(f.default), default=f.default)
+    import record  # record.py imports this module
+    return record.record(str(path))
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
-    _add_flags(sub.add_parser("record", help="record scripted demonstrations"), RecordConfig)
     sub.add_parser("inspect", help="print a dataset's summary").add_argument("dataset")
     args = parser.parse_args(argv)
     try:
-        if args.cmd == "record":
-            kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(RecordConfig)}
-            record(**kw)
-        else:
-            ds = LeRobotDataset(args.dataset)
-            styles = sorted({str(e.get("operator_style")) for e in ds.episodes if "operator_style" in e})
-            print(json.dumps({"root": str(ds.root), "version": ds.version, "fps": ds.fps, "episodes": ds.num_episodes,
-                              "frames": ds.num_frames, "tasks": len(ds.tasks), "operator_styles": styles,
-                              "features": {k: f"{f['dtype']} {f.get('shape')}" for k, f in ds.features.items()}}, indent=1))
+        ds = LeRobotDataset(args.dataset)
+        styles = sorted({str(e.get("operator_style")) for e in ds.episodes if "operator_style" in e})
+        print(json.dumps({"root": str(ds.root), "version": ds.version, "fps": ds.fps, "episodes": ds.num_episodes,
+                          "frames": ds.num_frames, "tasks": len(ds.tasks), "operator_styles": styles,
+                          "features": {k: f"{f['dtype']} {f.get('shape')}" for k, f in ds.features.items()}}, indent=1))
     except (DatasetError, ValueError) as e:
         raise SystemExit(f"data.py: {e}") from None
 

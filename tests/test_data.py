@@ -1,7 +1,6 @@
 """data.py: LeRobot v3.0 write/read (images in parquet, MP4), v2.1, validation, stats, chunks, CSD helpers."""
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
@@ -301,35 +300,3 @@ def test_label_store_round_trip(tmp_path):
     assert back.get(3, 10) == {"episode_index": 3, "frame_index": 10, "x": 100.0, "y": 900.0,
                                "confidence": pytest.approx(0.9), "label": "bottom left", "teacher": "oracle"}
     assert back.get(0, 5)["label"] is None and back.get(9, 9) is None
-
-
-def test_record_reads_back_frame_exact(tmp_path):
-    """A tiny real recording (one suite, one demo per task, 2 worker processes) against a re-run."""
-    tabletop = pytest.importorskip("tabletop")
-    out = data.record(str(tmp_path / "rec"), suite="tabletop_spatial", episodes_per_task=1, seed=3, workers=2,
-                      image_size=32)
-    ds = data.LeRobotDataset(out, required_features=[*data.LIBERO_IMAGE_KEYS, data.STATE_KEY, data.ACTION_KEY,
-                                                     data.TARGET_CENTER_KEY, data.TARGET_VISIBLE_KEY])
-    info = json.loads((out / "meta/info.json").read_text())
-    assert ds.num_episodes >= 1 and info["tabletop"]["attempted"] == 10
-    assert ds.num_episodes + info["tabletop"]["discarded"] == 10
-    seeds = [e["seed"] for e in ds.episodes]
-    assert len(set(seeds)) == len(seeds) and all(e["operator_style"] == tabletop.EXPERT_STYLES[e["operator_id"]]
-                                                 for e in ds.episodes)
-    ep = ds.episodes[0]
-    env = tabletop.make_env(ep["suite"], ep["task_id"], image_size=32)
-    expert = tabletop.ScriptedExpert(ep["operator_id"], seed=ep["seed"])
-    obs, inf = env.reset(seed=ep["seed"])
-    expert.reset(env)
-    for i in range(ep["from_index"], ep["to_index"]):
-        item = ds[i]
-        action = expert.act(env)
-        np.testing.assert_array_equal(item[data.ACTION_KEY], action)
-        np.testing.assert_array_equal(item[data.STATE_KEY], obs["state"])
-        np.testing.assert_array_equal(item[data.LIBERO_IMAGE_KEYS[0]], obs["agentview_image"])
-        np.testing.assert_array_equal(item[data.LIBERO_IMAGE_KEYS[1]], obs["wrist_image"])
-        np.testing.assert_array_equal(item[data.TARGET_CENTER_KEY], inf["target_center"])
-        assert item[data.TARGET_VISIBLE_KEY] == inf["target_visible"] and item["task"] == env.instruction
-        obs, _, _, _, inf = env.step(action)
-    assert inf["success"]  # the last recorded action completed the task
-    data.close_envs([env])

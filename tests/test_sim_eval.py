@@ -9,6 +9,7 @@ import torch
 
 import data
 import libero_env
+import record
 import sim_eval
 import tabletop
 
@@ -66,7 +67,7 @@ def test_expert_scores_high_and_results_validate(tmp_path):
 
 
 def test_demo_layouts_replay_the_recorded_layouts(tmp_path):
-    ds = str(data.record(str(tmp_path / "demos"), suite="tabletop_goal", episodes_per_task=2, workers=0, image_size=16))
+    ds = str(record.record(str(tmp_path / "demos"), suite="tabletop_goal", episodes_per_task=2, workers=0, image_size=16))
     out = run(tmp_path, "--policy", "expert", "--suite", "tabletop_goal", "--tasks", "3", "--episodes_per_task", "2",
               "--demo_layouts", str(ds))
     s = out["suites"]["tabletop_goal"]

@@ -1,0 +1,51 @@
+"""record.py: a tiny real recording reads back frame-exact against a re-run; the recording's guards."""
+import json
+
+import numpy as np
+import pytest
+
+import data
+import record
+import tabletop
+
+
+def test_record_reads_back_frame_exact(tmp_path):
+    """A tiny real recording (one suite, one demo per task, 2 worker processes) against a re-run."""
+    out = record.record(str(tmp_path / "rec"), suite="tabletop_spatial", episodes_per_task=1, seed=3, workers=2,
+                      image_size=32)
+    ds = data.LeRobotDataset(out, required_features=[*data.LIBERO_IMAGE_KEYS, data.STATE_KEY, data.ACTION_KEY,
+                                                     data.TARGET_CENTER_KEY, data.TARGET_VISIBLE_KEY])
+    info = json.loads((out / "meta/info.json").read_text())
+    assert ds.num_episodes >= 1 and info["tabletop"]["attempted"] == 10
+    assert ds.num_episodes + info["tabletop"]["discarded"] == 10
+    seeds = [e["seed"] for e in ds.episodes]
+    assert len(set(seeds)) == len(seeds) and all(e["operator_style"] == tabletop.EXPERT_STYLES[e["operator_id"]]
+                                                 for e in ds.episodes)
+    ep = ds.episodes[0]
+    env = tabletop.make_env(ep["suite"], ep["task_id"], image_size=32)
+    expert = tabletop.ScriptedExpert(ep["operator_id"], seed=ep["seed"])
+    obs, inf = env.reset(seed=ep["seed"])
+    expert.reset(env)
+    for i in range(ep["from_index"], ep["to_index"]):
+        item = ds[i]
+        action = expert.act(env)
+        np.testing.assert_array_equal(item[data.ACTION_KEY], action)
+        np.testing.assert_array_equal(item[data.STATE_KEY], obs["state"])
+        np.testing.assert_array_equal(item[data.LIBERO_IMAGE_KEYS[0]], obs["agentview_image"])
+        np.testing.assert_array_equal(item[data.LIBERO_IMAGE_KEYS[1]], obs["wrist_image"])
+        np.testing.assert_array_equal(item[data.TARGET_CENTER_KEY], inf["target_center"])
+        assert item[data.TARGET_VISIBLE_KEY] == inf["target_visible"] and item["task"] == env.instruction
+        obs, _, _, _, inf = env.step(action)
+    assert inf["success"]  # the last recorded action completed the task
+    record.close_envs([env])
+
+
+def test_record_refuses_an_existing_dataset_and_an_unknown_suite(tmp_path):
+    out = record.record(str(tmp_path / "rec"), suite="tabletop_goal", episodes_per_task=1, workers=0, image_size=16)
+    with pytest.raises(SystemExit, match="already there"):
+        record.record(str(out), suite="tabletop_goal", episodes_per_task=1, workers=0, image_size=16)
+    with pytest.raises(SystemExit, match="--suite tabletop_nope: unknown"):
+        record.main(["--suite", "tabletop_nope", "--out", str(tmp_path / "other"), "--workers", "0"])
+    with pytest.raises(SystemExit, match="episodes_per_task must be >= 1"):
+        record.main(["--episodes_per_task", "0", "--out", str(tmp_path / "other")])
+    assert data.ensure_embedded_dataset(out) == out  # present: not re-recorded
