@@ -154,6 +154,8 @@ class CSDConfig:
             raise ValueError(f"--eval_every must be >= 0 (0 = no learning curve), got {self.eval_every}")
 
 
+PAPER_FIXED = {"lr", "weight_decay", "batch_size", "grad_clip", "steps", "save_every", "freeze_vision",
+               "label_smoothing"}  # App. A.1's values; the rest (warmup, schedule, curve) are this code's
 PRESETS = {
     "paper": {},  # App. A.1 as written
     "tiny": {"steps": 3000, "batch_size": 16, "lr": 3e-4, "warmup_steps": 100, "schedule": "cosine",
@@ -179,9 +181,11 @@ def parse_config(argv=None) -> tuple[CSDConfig, dict]:
         raise SystemExit(f"--preset {preset}: expected auto or one of {', '.join(PRESETS)}")
     changed = {k: v for k, v in PRESETS[preset].items() if k not in given and v != getattr(CSDConfig, k)}
     if changed and os.environ.get("RANK", "0") == "0":
-        paper = CSDConfig()
-        print(f"preset {preset}: changes the paper's " + ", ".join(f"{k} {getattr(paper, k)} -> {v}" for k, v in changed.items())
-              + (" (a random-init vision tower has nothing to preserve: it is trained)" if "freeze_vision" in changed else ""))
+        paper, own = CSDConfig(), {k: v for k, v in changed.items() if k not in PAPER_FIXED}
+        print(f"preset {preset}: changes the paper's " + ", ".join(
+            f"{k} {getattr(paper, k)} -> {v}" for k, v in changed.items() if k in PAPER_FIXED)
+            + (" (a random-init vision tower has nothing to preserve: it is trained)" if "freeze_vision" in changed else "")
+            + ("; and its own settings " + ", ".join(f"{k} {v}" for k, v in own.items()) if own else ""))
     try:
         return CSDConfig(**{**changed, **given, "preset": preset}), given
     except ValueError as e:

@@ -544,8 +544,9 @@ class Trainer:
                 rec.update(samples_per_s=n / dt, data_wait_frac=wait / dt)
                 self.log(fh, rec)
                 bar.update(1)
-                bar.set_postfix(loss=f"{rec['loss']:.4f}", flow=f"{rec['flow_loss']:.4f}", kl=f"{rec['kl']:.3f}",
-                                klw=f"{rec['kl_weight']:.2g}", lr=f"{rec['lr']:.2g}", gn=f"{rec['grad_norm']:.2f}",
+                latent = {} if cfg.no_latent else dict(kl=f"{rec['kl']:.3f}", klw=f"{rec['kl_weight']:.2g}")
+                bar.set_postfix(loss=f"{rec['loss']:.4f}", flow=f"{rec['flow_loss']:.4f}", **latent,
+                                lr=f"{rec['lr']:.2g}", gn=f"{rec['grad_norm']:.2f}",
                                 sps=f"{rec['samples_per_s']:.1f}", wait=f"{rec['data_wait_frac']:.0%}")
                 if self.step % cfg.eval_every == 0 or self.step == stop:
                     self.run_eval(fh, bar)
