@@ -90,7 +90,7 @@ def parse_label(text: str) -> str | None:
 @dataclass
 class CSDConfig:
     preset: str = "auto"  # auto (tiny for --vlm tiny, else paper) | tiny | tiny_1h | paper
-    vlm: str = "tiny"  # student: "tiny" or a SmolVLM hub id / folder
+    vlm: str = "tiny"  # student: "tiny" (or tiny64 ..., model.TINY_GEOMETRIES) or a SmolVLM hub id / folder
     dataset: str = data.DEFAULT_DATASET  # LeRobot dataset folder or hub id (the default is recorded if missing)
     image_key: str = data.LIBERO_IMAGE_KEYS[0]  # the camera the teacher and student see (agentview)
     teacher: str = "oracle"  # oracle | a Qwen3-VL hub id or folder
@@ -176,7 +176,8 @@ def parse_config(argv=None) -> tuple[CSDConfig, dict]:
     given = vars(p.parse_args(argv))
     preset = given.get("preset", "auto")
     if preset == "auto":
-        preset = "tiny" if given.get("vlm", "tiny") == "tiny" else "paper"
+        from model import TINY_GEOMETRIES
+        preset = "tiny" if given.get("vlm", "tiny") in TINY_GEOMETRIES else "paper"
     if preset not in PRESETS:
         raise SystemExit(f"--preset {preset}: expected auto or one of {', '.join(PRESETS)}")
     changed = {k: v for k, v in PRESETS[preset].items() if k not in given and v != getattr(CSDConfig, k)}
@@ -357,7 +358,8 @@ def load_student(name: str, image_size: int, seed: int, corpus=()):
     import model
     torch.manual_seed(seed)
     try:
-        vlm, proc = model.load_vlm(name, image_size or None, extra_corpus=tuple(corpus)) if name == "tiny" else \
+        vlm, proc = model.load_vlm(name, image_size or None, extra_corpus=tuple(corpus)) if name in \
+            model.TINY_GEOMETRIES else \
             model.load_vlm(name, image_size or None)
         proc.image_processor.do_image_splitting = False  # one image at the model's size (SmolVLA feeds it so)
         return vlm, proc

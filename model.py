@@ -90,6 +90,13 @@ TINY_VLM = dict(  # trains on a 2-core CPU; 16 image tokens per 128 px camera (8
     vision_config=dict(hidden_size=128, intermediate_size=512, num_hidden_layers=2, num_attention_heads=4,
                        image_size=128, patch_size=16),
     scale_factor=2, image_token_id=3, tie_word_embeddings=False)
+# Named tiny geometries (`--vlm NAME`; checkpoints carry their own, so loading needs no name). Measured with CSD on
+# the 1,200-episode recording (README "Where to look"): 64 tokens per camera beat 16 (54-57 % vs 48 % held-out).
+TINY_GEOMETRIES = {
+    "tiny": TINY_VLM,
+    "tiny64": {**TINY_VLM, "scale_factor": 1},  # 64 tokens: the same 8x8 patches, no pixel shuffle
+    "tiny64p8": {**TINY_VLM, "vision_config": {**TINY_VLM["vision_config"], "patch_size": 8}},  # 16x16 patches, shuffle 2
+}
 SPECIAL_TOKENS = ["<pad>", "<|im_start|>", "<end_of_utterance>", "<image>", "<fake_token_around_image>",
                   "<global-img>"]  # ids 0..5 in every tiny tokenizer; <image> = 3 = TINY_VLM image_token_id
 CHAT_TEMPLATE = (  # SmolVLM's turn format: "<|im_start|>User:<image>text<end_of_utterance>\nAssistant: label"
@@ -103,7 +110,7 @@ CHAT_TEMPLATE = (  # SmolVLM's turn format: "<|im_start|>User:<image>text<end_of
 # ----------------------------------------------------------------------------------------------- config
 @dataclass
 class XSVLAConfig:
-    vlm: str = "tiny"                 # "tiny", a hub id, or a local folder (e.g. csd.ckpt/)
+    vlm: str = "tiny"                 # "tiny" (TINY_GEOMETRIES: also tiny64...), a hub id, or a folder (csd.ckpt/)
     pretrained: bool = True           # False: random weights from the embedded geometry (no download; tests, bench)
     num_vlm_layers: int = 4           # retained text layers (App. A.1: 16 for the paper's SmolVLM2)
     chunk_size: int = 16              # k, actions per chunk [silent; SmolVLA 50; tiny 16 from the DESIGN probe]
@@ -232,18 +239,20 @@ def image_seq_len(config: SmolVLMConfig) -> int:
 def load_vlm(name_or_path: str, image_size: int | None = None, extra_corpus=(), pretrained: bool = True):
     """-> (SmolVLMForConditionalGeneration with LM head, SmolVLMProcessor or None).
 
-    "tiny": random init from TINY_VLM + the locally trained tokenizer (no network). A hub id / folder: from_pretrained,
-    or with pretrained=False the embedded SmolVLM2-256M geometry with random weights and no processor."""
-    if name_or_path == "tiny" or not pretrained:
-        geometry = TINY_VLM if name_or_path == "tiny" else SMOLVLM2_256M
-        if name_or_path not in ("tiny", PAPER_VLM):
-            raise ValueError(f"pretrained=False builds only 'tiny' or {PAPER_VLM!r}, not {name_or_path!r}")
+    "tiny" (or another TINY_GEOMETRIES name): random init + the locally trained tokenizer (no network). A hub id /
+    folder: from_pretrained, or with pretrained=False the embedded SmolVLM2-256M geometry, random, no processor."""
+    tiny = name_or_path in TINY_GEOMETRIES
+    if tiny or not pretrained:
+        geometry = TINY_GEOMETRIES[name_or_path] if tiny else SMOLVLM2_256M
+        if not tiny and name_or_path != PAPER_VLM:
+            raise ValueError(f"pretrained=False builds only {', '.join(TINY_GEOMETRIES)} or {PAPER_VLM!r}, "
+                             f"not {name_or_path!r}")
         config = SmolVLMConfig(**json.loads(json.dumps(geometry)))
         if image_size is not None:
             config.vision_config.image_size = image_size
         vlm = SmolVLMForConditionalGeneration(config)
         processor = None
-        if name_or_path == "tiny":
+        if tiny:
             tokenizer = build_tiny_tokenizer(extra_corpus)
             assert tokenizer.convert_tokens_to_ids("<image>") == config.image_token_id
             processor = build_processor(tokenizer, config.vision_config.image_size, image_seq_len(config))

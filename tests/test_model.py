@@ -131,6 +131,20 @@ def test_save_load_reproduces_actions_bit_for_bit(policy, tmp_path):
         policy.save_pretrained(tmp_path / "bad", stats={"action": {"mean": [0.0] * 6}})
 
 
+def test_named_tiny_geometries_set_the_image_tokens(tmp_path):
+    for name, n in (("tiny", 16), ("tiny64", 64), ("tiny64p8", 64)):  # per 128 px camera
+        vlm, proc = M.load_vlm(name)
+        assert M.image_seq_len(vlm.config) == n == proc.image_seq_len
+    torch.manual_seed(0)
+    p = M.XSVLA(M.XSVLAConfig.preset("tiny", vlm="tiny64", **SMALL)).eval()  # 64 px: 4x4 patches, no shuffle
+    assert p.vlm_config.scale_factor == 1 and M.image_seq_len(p.vlm_config) == 16
+    p.save_pretrained(tmp_path / "ckpt")
+    loaded = M.XSVLA.from_pretrained(tmp_path / "ckpt").eval()  # rebuilt from config.json: the geometry travels
+    batch, noise = make_batch(p), torch.randn(2, p.cfg.chunk_size, p.cfg.action_dim)
+    assert loaded.vlm_config.scale_factor == 1
+    assert torch.equal(p.sample_actions(batch, noise=noise), loaded.sample_actions(batch, noise=noise))
+
+
 def test_tiny_tokenizer_is_reproduced_exactly():
     a, b = M.build_tiny_tokenizer(["Return only the label"]), M.build_tiny_tokenizer(["Return only the label"])
     assert a.backend_tokenizer.to_str() == b.backend_tokenizer.to_str() and len(a) == M.TINY_VOCAB
