@@ -91,7 +91,7 @@ TINY_VLM = dict(  # trains on a 2-core CPU; 16 image tokens per 128 px camera (8
                        image_size=128, patch_size=16),
     scale_factor=2, image_token_id=3, tie_word_embeddings=False)
 # Named tiny geometries (`--vlm NAME`; checkpoints carry their own, so loading needs no name). Measured with CSD on
-# the 1,200-episode recording (README "Where to look"): 64 tokens per camera beat 16 (54-57 % vs 48 % held-out).
+# the 1,200-episode recording (README, "More image tokens move CSD further"): 64 tokens beat 16 (54-57 % vs 48 %).
 TINY_GEOMETRIES = {
     "tiny": TINY_VLM,
     "tiny64": {**TINY_VLM, "scale_factor": 1},  # 64 tokens: the same 8x8 patches, no pixel shuffle
