@@ -26,7 +26,7 @@ def sim_json(successes: dict[str, int], train_config: dict | None = None, n: int
     config = {"command": "sim_eval.py --ckpt lfm.ckpt --json results/sim/x.json", "eval": dataclasses.asdict(cfg),
               "world_size": 1, "versions": {}, "checkpoint": ckpt}
     out = sim_eval.summarize(cfg, eps, config, {"wall_s": 120.0})
-    sim_eval.validate_results(out)
+    results.validate_results(out)
     return out
 
 
@@ -82,7 +82,7 @@ def test_approach_table_only_for_files_that_record_it(tree):
     d = sim_json(ALL, TRAIN, approach=True)
     d["suites"]["tabletop_goal"]["approach"]["none"] += 1
     with pytest.raises(ValueError, match="approach: does not count every episode"):
-        sim_eval.validate_results(d)
+        results.validate_results(d)
 
 
 def test_failure_fractions_add_up(tree):
