@@ -1,6 +1,6 @@
 """The embedded demonstrations: the tabletop suite's scripted operators recorded into a LeRobot v3.0 dataset.
 
-Every task of the chosen suites is attempted `episodes_per_task` times by tabletop.ScriptedExpert, the three
+Every task of the chosen suites is attempted `episodes_per_task` times by expert.ScriptedExpert, the three
 operator styles rotating across repetitions and tasks; failed demonstrations are discarded (counted in
 meta/info.json's "tabletop" block with the recording config). Each frame keeps both cameras (PNG), the state,
 the action, and the simulator's annotation of the current sub-task's target (annotation.target_center /
@@ -58,18 +58,19 @@ def close_envs(envs) -> None:
 
 def _record_one(job: dict) -> dict:
     """Run one scripted demonstration; frames hold PNG bytes (encoded here, in the worker)."""
+    import expert
     import tabletop
     key = (job["suite"], job["task_id"], job["image_size"])
     if key not in _ENVS:
         _ENVS[key] = tabletop.make_env(job["suite"], job["task_id"], image_size=job["image_size"])
     env = _ENVS[key]
-    expert = tabletop.ScriptedExpert(job["style"], seed=job["seed"])
+    operator = expert.ScriptedExpert(job["style"], seed=job["seed"])
     obs, info = env.reset(seed=job["seed"])
-    expert.reset(env)
+    operator.reset(env)
     cols = {k: [] for k in (*LIBERO_IMAGE_KEYS, STATE_KEY, ACTION_KEY, TARGET_CENTER_KEY, TARGET_VISIBLE_KEY)}
     success = False
     for _ in range(env.max_episode_steps):
-        action = np.asarray(expert.act(env), np.float32)
+        action = np.asarray(operator.act(env), np.float32)
         cols[LIBERO_IMAGE_KEYS[0]].append(encode_png(obs["agentview_image"]))
         cols[LIBERO_IMAGE_KEYS[1]].append(encode_png(obs["wrist_image"]))
         cols[STATE_KEY].append(np.asarray(obs["state"], np.float32))

@@ -69,6 +69,7 @@ import torch
 from tqdm import tqdm
 
 import data
+import expert
 import tabletop
 from libero_env import LIBERO_STEP_LIMITS, LiberoEnv, import_libero, libero_task_names
 from results import EPISODE_OPTIONAL, EPISODE_SCHEMA, REACHED, format_table, validate_results, wilson
@@ -161,9 +162,9 @@ class RandomPolicy(BlindPolicy):
 
 
 class ExpertPolicy(BlindPolicy):
-    """tabletop.ScriptedExpert (privileged sim state); operator style and jitter from the episode seed."""
+    """expert.ScriptedExpert (privileged sim state); operator style and jitter from the episode seed."""
     def reset(self, env, seed: int):
-        self.expert = tabletop.ScriptedExpert(seed % len(tabletop.EXPERT_STYLES), seed=seed)
+        self.expert = expert.ScriptedExpert(seed % len(tabletop.EXPERT_STYLES), seed=seed)
         self.expert.reset(env)
 
     def act(self, obs: dict, env) -> np.ndarray:

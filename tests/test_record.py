@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import data
+import expert
 import record
 import tabletop
 
@@ -23,12 +24,12 @@ def test_record_reads_back_frame_exact(tmp_path):
                                                  for e in ds.episodes)
     ep = ds.episodes[0]
     env = tabletop.make_env(ep["suite"], ep["task_id"], image_size=32)
-    expert = tabletop.ScriptedExpert(ep["operator_id"], seed=ep["seed"])
+    operator = expert.ScriptedExpert(ep["operator_id"], seed=ep["seed"])
     obs, inf = env.reset(seed=ep["seed"])
-    expert.reset(env)
+    operator.reset(env)
     for i in range(ep["from_index"], ep["to_index"]):
         item = ds[i]
-        action = expert.act(env)
+        action = operator.act(env)
         np.testing.assert_array_equal(item[data.ACTION_KEY], action)
         np.testing.assert_array_equal(item[data.STATE_KEY], obs["state"])
         np.testing.assert_array_equal(item[data.LIBERO_IMAGE_KEYS[0]], obs["agentview_image"])

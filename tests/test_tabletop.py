@@ -3,6 +3,7 @@ target_center annotation. Run: python -m pytest tests/test_tabletop.py -x -q"""
 import numpy as np
 import pytest
 
+import expert as E
 import tabletop as T
 
 
@@ -73,7 +74,7 @@ def test_demo_seeds_disjoint_from_eval_states():
 def test_expert_succeeds_do_nothing_fails(suite):
     for task_id, style in ((1, 0), (6, 2)):
         env = T.make_env(suite, task_id, render=False)
-        ok, steps, reason = T.rollout(env, [T.ScriptedExpert(style, seed=5)], init_state=4)
+        ok, steps, reason = E.rollout(env, [E.ScriptedExpert(style, seed=5)], init_state=4)
         assert ok and reason == "none" and steps < env.max_episode_steps, (suite, task_id, style, reason)
     env.reset(options={"init_state": 4})
     info = run(env, lambda e: np.array([0, 0, 0, 0, 0, 0, -1.0]))
@@ -83,7 +84,7 @@ def test_expert_succeeds_do_nothing_fails(suite):
 def test_failure_reasons_wrong_object_and_dropped():
     env = T.make_env("tabletop_object", 0, render=False)  # "put the red cube in the basket"
     env.reset(options={"init_state": 2})
-    expert = T.ScriptedExpert(1, seed=0)
+    expert = E.ScriptedExpert(1, seed=0)
     expert.reset(env, subtasks=[("in", "red_cylinder", "basket")])  # an operator who picks the distractor
     info = run(env, expert.act)
     assert not info["success"] and env.failure_reason() == "wrong_object"
@@ -102,7 +103,7 @@ def test_approach_names_the_object_reached_first():
     env = T.make_env("tabletop_object", 0, render=False)  # "put the red cube in the basket"
     env.reset(options={"init_state": 2})
     assert env.approach() == {"reached": "none", "target_cm": None}  # the gripper starts high
-    expert = T.ScriptedExpert(1, seed=0)
+    expert = E.ScriptedExpert(1, seed=0)
     expert.reset(env)
     run(env, expert.act)
     assert env.approach()["reached"] == "target" and env.approach()["target_cm"] < 1.0
@@ -120,8 +121,8 @@ def test_averaged_styles_fail():
         env = T.make_env(suite, task_id, render=False)
         for seed in (0, 1):
             for s in range(3):
-                per_style[s] += T.rollout(env, [T.ScriptedExpert(s, seed=seed)], seed=seed)[0]
-            averaged.append(T.rollout(env, [T.ScriptedExpert(s, seed=seed) for s in range(3)], seed=seed)[0])
+                per_style[s] += E.rollout(env, [E.ScriptedExpert(s, seed=seed)], seed=seed)[0]
+            averaged.append(E.rollout(env, [E.ScriptedExpert(s, seed=seed) for s in range(3)], seed=seed)[0])
     per_style /= 2 * len(cases)
     print("by style", per_style, "averaged", np.mean(averaged))
     assert per_style.min() >= 0.8 and np.mean(averaged) <= per_style.min() - 0.3
@@ -139,7 +140,7 @@ def test_target_center_on_target_pixels():
 def test_long_task_target_switches():
     env = T.make_env("tabletop_long", 0, render=False)
     env.reset(options={"init_state": 1})
-    expert = T.ScriptedExpert(0, seed=1)
+    expert = E.ScriptedExpert(0, seed=1)
     expert.reset(env)
     first, centers, info = env.task.subtasks[0][1], [], {}
     for _ in range(env.max_episode_steps):
@@ -158,7 +159,7 @@ def test_long_task_wrong_second_object():
     """Failure analysis restarts per sub-task: first step right, then the distractor -> wrong_object."""
     env = T.make_env("tabletop_long", 0, render=False)  # red cube -> basket, then blue cylinder -> plate
     env.reset(options={"init_state": 3})
-    expert = T.ScriptedExpert(1, seed=3)
+    expert = E.ScriptedExpert(1, seed=3)
     expert.reset(env, subtasks=[env.task.subtasks[0], ("on", "red_cylinder", "plate")])
     info = run(env, expert.act)
     assert info["subtask"] == 1 and not info["success"] and env.failure_reason() == "wrong_object"
