@@ -6,9 +6,11 @@ meta/info.json's "tabletop" block with the recording config). Each frame keeps b
 the action, and the simulator's annotation of the current sub-task's target (annotation.target_center /
 target_visible), which CSD's oracle teacher reads. Episodes are written repetition-major, so data.split_episodes'
 held-out tail covers every task. Workers are spawned processes, each with its own environments (EGL contexts do
-not survive a fork).
+not survive a fork). `--styles` records a subset of the operators on the same layouts (the seeds do not depend
+on it): `--styles left_low_fast` is the single-operator control for the multi-operator default.
 
     python record.py --suite all --episodes_per_task 10 --out demos/tabletop --workers 2
+    python record.py --suite tabletop_spatial --episodes_per_task 10 --styles left_low_fast --out demos/spatial100_1op
 """
 from __future__ import annotations
 
@@ -35,12 +37,31 @@ class RecordConfig:
     seed: int = 0  # base demonstration seed (tabletop keeps these layouts off the 50 eval init states)
     workers: int = 2  # worker processes, each with its own environments (0: in this process)
     image_size: int = 128  # camera resolution (square)
+    styles: str = "all"  # operator styles, rotating: "all" or comma-separated names / ids of tabletop.EXPERT_STYLES
 
     def __post_init__(self):
+        self.style_ids()  # fail on a bad name before anything is recorded
         if self.episodes_per_task < 1:
             raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
         if self.image_size < 16:
             raise ValueError(f"image_size must be >= 16, got {self.image_size}")
+
+    def style_ids(self) -> tuple[int, ...]:
+        """--styles as operator ids; "all" = every style (the default multi-operator recording)."""
+        from tabletop import EXPERT_STYLES
+        if self.styles == "all":
+            return tuple(range(len(EXPERT_STYLES)))
+        ids = []
+        for s in (x.strip() for x in self.styles.split(",")):
+            if s.isdigit() and int(s) < len(EXPERT_STYLES):
+                ids.append(int(s))
+            elif s in EXPERT_STYLES:
+                ids.append(EXPERT_STYLES.index(s))
+            else:
+                raise ValueError(f"--styles {self.styles!r}: {s!r} is not a style id or one of {', '.join(EXPERT_STYLES)}")
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"--styles {self.styles!r}: a style is listed twice")
+        return tuple(ids)
 
 
 _ENVS: dict = {}  # per worker process: (suite, task_id, image_size) -> env
@@ -96,19 +117,19 @@ def record_jobs(cfg: RecordConfig) -> list[dict]:
     if bad:
         raise SystemExit(f"--suite {bad[0]}: unknown (expected 'all' or one of {', '.join(tabletop.SUITES)})")
     tasks = [(s, t) for s in suites for t in range(len(tabletop.SUITES[s]))]
-    jobs = []
+    styles, jobs = cfg.style_ids(), []
     for rep in range(cfg.episodes_per_task):
         for pos, (s, t) in enumerate(tasks):
-            jobs.append({"suite": s, "task_id": t, "style": (rep + pos) % len(tabletop.EXPERT_STYLES),
+            jobs.append({"suite": s, "task_id": t, "style": styles[(rep + pos) % len(styles)],
                          "seed": cfg.seed * 1_000_000 + len(jobs), "image_size": cfg.image_size})
     return jobs
 
 
 def record(out: str = DEFAULT_DATASET, suite: str = "all", episodes_per_task: int = DEFAULT_EPISODES_PER_TASK,
-           seed: int = 0, workers: int = 2, image_size: int = 128) -> Path:
+           seed: int = 0, workers: int = 2, image_size: int = 128, styles: str = "all") -> Path:
     """Record scripted multi-style demonstrations into a LeRobot v3.0 dataset; keep successes only."""
     import tabletop
-    cfg = RecordConfig(out, suite, episodes_per_task, seed, workers, image_size)
+    cfg = RecordConfig(out, suite, episodes_per_task, seed, workers, image_size, styles)
     out_path = Path(cfg.out)
     if (out_path / "meta/info.json").exists():
         raise SystemExit(f"--out {out_path}: a dataset is already there (delete it or choose another folder)")

@@ -303,7 +303,9 @@ def training(d: dict) -> str:
     if not tc:
         return f"not recorded in {ckpt.get('path')}"
     steps, done = tc.get("steps"), tc.get("step", tc.get("steps"))
-    parts = [f"preset {tc.get('preset')}", f"init {tc.get('init')}", "no latent" if tc.get("no_latent") else "latent",
+    hold = tc.get("holdout_frac", 0.1)
+    parts = [f"preset {tc.get('preset')}", f"init {tc.get('init')}", f"data {tc.get('dataset')}"
+             + ("" if hold == 0.1 else f" (holdout_frac {hold})"), "no latent" if tc.get("no_latent") else "latent",
              f"{done} steps" + (f" of {steps} (cut short)" if done != steps else ""),
              f"batch {tc.get('batch_size')}" + (f" x {tc['world_size']} ranks" if tc.get("world_size", 1) > 1 else ""),
              f"seed {tc.get('seed')}"]

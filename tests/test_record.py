@@ -50,3 +50,16 @@ def test_record_refuses_an_existing_dataset_and_an_unknown_suite(tmp_path):
     with pytest.raises(SystemExit, match="episodes_per_task must be >= 1"):
         record.main(["--episodes_per_task", "0", "--out", str(tmp_path / "other")])
     assert data.ensure_embedded_dataset(out) == out  # present: not re-recorded
+
+
+def test_styles_choose_the_operators_on_the_same_layouts():
+    every = record.record_jobs(record.RecordConfig(suite="tabletop_spatial", episodes_per_task=3))
+    one = record.record_jobs(record.RecordConfig(suite="tabletop_spatial", episodes_per_task=3, styles="right_mid"))
+    two = record.record_jobs(record.RecordConfig(suite="tabletop_spatial", episodes_per_task=3, styles="2,0"))
+    assert [j["seed"] for j in every] == [j["seed"] for j in one] == [j["seed"] for j in two]  # same layouts
+    assert {j["style"] for j in one} == {1} and [j["style"] for j in two[:3]] == [2, 0, 2]
+    assert [j["style"] for j in every[:4]] == [0, 1, 2, 0]  # the default rotation, unchanged
+    with pytest.raises(SystemExit, match="--styles 'slow': 'slow' is not a style id"):
+        record.main(["--styles", "slow", "--out", "unused"])
+    with pytest.raises(SystemExit, match="listed twice"):
+        record.main(["--styles", "1,right_mid", "--out", "unused"])
