@@ -22,10 +22,10 @@ Choices (the paper is silent):
   camera ray to that center hits the object first (the gripper can occlude it).
 - Evaluation init states: NUM_INIT_STATES per task from rng stream (suite, task, 0, i); demonstration layouts from
   stream (suite, task, 1, seed): separate streams, so a demo never replays an evaluation state.
-- Expert (expert.py): ACT-style waypoint tables (scripted_policy.py), purely time-indexed. Three operator styles differ in
-  approach side (left / right / top), approach height, speed (2x range) and gripper dwell. They are genuinely
-  multimodal in time: the per-step mean of the three styles' actions is at the mean of three different phases, so it
-  closes the fingers above or beside the object and rarely grasps (`--expert` prints its success rate).
+- Expert (expert.py): ACT-style waypoint tables (scripted_policy.py), purely time-indexed. Three operator styles
+  differ in approach side (left / right / top), approach height, speed (2x range) and gripper dwell. They are
+  genuinely multimodal in time: the per-step mean of the three styles' actions is at the mean of three different
+  phases, so it closes the fingers above or beside the object and rarely grasps (`--expert` prints its success).
 
 Run:
     python tabletop.py --list
