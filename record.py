@@ -58,7 +58,8 @@ class RecordConfig:
             elif s in EXPERT_STYLES:
                 ids.append(EXPERT_STYLES.index(s))
             else:
-                raise ValueError(f"--styles {self.styles!r}: {s!r} is not a style id or one of {', '.join(EXPERT_STYLES)}")
+                names = ", ".join(EXPERT_STYLES)
+                raise ValueError(f"--styles {self.styles!r}: {s!r} is not a style id or one of {names}")
         if len(set(ids)) != len(ids):
             raise ValueError(f"--styles {self.styles!r}: a style is listed twice")
         return tuple(ids)
