@@ -7,10 +7,10 @@ the action, and the simulator's annotation of the current sub-task's target (ann
 target_visible), which CSD's oracle teacher reads. Episodes are written repetition-major, so data.split_episodes'
 held-out tail covers every task. Workers are spawned processes, each with its own environments (EGL contexts do
 not survive a fork). `--styles` records a subset of the operators on the same layouts (the seeds do not depend
-on it): `--styles left_low_fast` is the single-operator control for the multi-operator default.
+on it): `--styles right_mid` is the single-operator control for the multi-operator default.
 
     python record.py --suite all --episodes_per_task 10 --out demos/tabletop --workers 2
-    python record.py --suite tabletop_spatial --episodes_per_task 10 --styles left_low_fast --out demos/spatial100_1op
+    python record.py --suite tabletop_spatial --episodes_per_task 10 --styles right_mid --out demos/spatial100_1op
 """
 from __future__ import annotations
 
