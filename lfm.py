@@ -94,7 +94,7 @@ class TrainConfig:
     action_key: str = data.ACTION_KEY  # action feature
     holdout_frac: float = 0.1  # last fraction of episodes held out for the z = 0 diagnostic (0: none)
     out: str = "lfm.ckpt"  # checkpoint folder (written atomically)
-    metrics: str = ""  # metrics.jsonl path; "" = runs/<out name>/metrics.jsonl beside out
+    metrics: str = ""  # metrics.jsonl path; "" = <out>.metrics.jsonl beside out (as csd.py), copied into each checkpoint
     budget: str = "default"  # named budget for the tiny preset on the 2-core CPU: default (3,000 steps) | 1h | 3h
     steps: int | None = None  # optimiser steps in total (schedule length); None = the budget's, else the preset's
     stop_after: int = 0  # stop (and save) once this step is reached, as if interrupted; 0 = run to `steps`
@@ -455,7 +455,7 @@ class Trainer:
             self.net = torch.nn.parallel.DistributedDataParallel(policy, device_ids=ids, find_unused_parameters=True)
         self.params = [p for p in policy.parameters() if p.requires_grad]
         self.out = Path(cfg.out)
-        self.metrics_path = Path(cfg.metrics) if cfg.metrics else self.out.parent / "runs" / self.out.stem / "metrics.jsonl"
+        self.metrics_path = Path(cfg.metrics) if cfg.metrics else self.out.with_name(self.out.name + ".metrics.jsonl")
         self.last_saved = start if cfg.resume else None
         self.totals = {"time": 0.0, "wait": 0.0, "samples": 0}
 

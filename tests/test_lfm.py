@@ -40,7 +40,7 @@ def run(dataset, out, *flags):
 
 
 def metrics(out) -> list[dict]:
-    path = Path(out).parent / "runs" / Path(out).stem / "metrics.jsonl"
+    path = Path(out).with_name(Path(out).name + ".metrics.jsonl")
     return [json.loads(l) for l in path.read_text().splitlines()]
 
 
@@ -230,7 +230,7 @@ def test_real_signal_with_workers_saves(dataset, tmp_path, group_sigterm):
            "--num_workers", "2", "--save_every", "10000", "--eval_every", "10000"]
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=group_sigterm)
-    log = tmp_path / "runs" / "sig" / "metrics.jsonl"
+    log = tmp_path / "sig.ckpt.metrics.jsonl"
     deadline = time.time() + 200
     while time.time() < deadline and (not log.exists() or len(log.read_text().splitlines()) < 2):
         time.sleep(0.5)
