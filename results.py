@@ -95,10 +95,19 @@ PAPER_CSD = {
     "balanced": {"untrained": (0, 500, 0.0, 0.0), "majority": (100, 500, 20.0, 20.0), "model": (293, 500, 58.6, 58.6),
                  "per_class": {"bottom center": (100, 78), "bottom right": (100, 72), "middle left": (100, 52),
                                "middle right": (100, 50), "center": (100, 41)}}}
-CLAIMS = (  # (row a, row b, what a - b measures)
-    ("csd_only", "vanilla", "CSD without LFM"), ("xsvla", "lfm_only", "CSD with LFM"),
-    ("xsvla", "image_only", "spatial labels vs image-only pretraining"),
-    ("lfm_only", "vanilla", "LFM without CSD"), ("xsvla", "csd_only", "LFM with CSD"))
+CLAIMS = (  # (row a, row b, what a - b measures, column compared, the paper's pair of PAPER_LIBERO rows)
+    ("csd_only", "vanilla", "CSD without LFM", "Avg", ("csd_only", "vanilla")),
+    ("xsvla", "lfm_only", "CSD with LFM", "Avg", ("xsvla", "lfm_only")),
+    ("xsvla", "image_only", "spatial labels vs image-only pretraining", "Avg", ("xsvla", "image_only")),
+    ("lfm_only", "vanilla", "LFM without CSD", "Avg", ("lfm_only", "vanilla")),
+    ("xsvla", "csd_only", "LFM with CSD", "Avg", ("xsvla", "csd_only")),
+    # the spatial suite alone, 100 demonstrations, 6,000 steps, nothing held out (README "What the numbers say")
+    ("spatial100_6k_train_layouts", "spatial100_6k_vanilla_train_layouts",
+     "CSD without LFM, spatial suite, its training layouts", "Spatial", ("csd_only", "vanilla")),
+    ("spatial100_6k", "spatial100_6k_vanilla", "CSD without LFM, spatial suite, new layouts", "Spatial",
+     ("csd_only", "vanilla")),
+    ("spatial100_6k_latent_train_layouts", "spatial100_6k_train_layouts",
+     "LFM with CSD, spatial suite, its training layouts", "Spatial", ("xsvla", "csd_only")))
 _SCORE = {"n": int, "correct": int, "micro": NUM, "macro": NUM, "per_class": {str: {"n": int, "correct": int}}}
 CSD_SCHEMA = {"checkpoint": str, "manifests": {str: {"n": int, "majority_label": str, "model": _SCORE,
                                                       "majority": _SCORE, "untrained": _SCORE}}}
@@ -362,17 +371,19 @@ def paper_md() -> list[str]:
 
 
 def claims_md(runs: list[Run]) -> list[str]:
-    got = {r.stem: rates(r.d).get("Avg") for r in runs if r.d}
+    got = {r.stem: rates(r.d) for r in runs if r.d}
     lines = []
-    for a, b, what in CLAIMS:
-        paper = f"paper, LIBERO: {PAPER_LIBERO[a][5] - PAPER_LIBERO[b][5]:+.1f}"
-        if got.get(a) is None or got.get(b) is None:
+    for a, b, what, col, (paper_a, paper_b) in CLAIMS:
+        paper = f"paper, LIBERO: {PAPER_LIBERO[paper_a][5] - PAPER_LIBERO[paper_b][5]:+.1f} average"
+        ra, rb = got.get(a, {}).get(col), got.get(b, {}).get(col)
+        if ra is None or rb is None:
             lines.append(f"- {what} ({a} - {b}): not run ({paper})")
             continue
-        (pa, la, ha), (pb, lb, hb) = got[a], got[b]
+        (pa, la, ha), (pb, lb, hb) = ra, rb
         overlap = "intervals overlap" if la <= hb and lb <= ha else "intervals disjoint"
-        lines.append(f"- {what} ({a} - {b}): {100 * (pa - pb):+.1f} points average, "
-                     f"{cell(got[a])} vs {cell(got[b])}, {overlap} ({paper})")
+        where = "average" if col == "Avg" else col
+        lines.append(f"- {what} ({a} - {b}): {100 * (pa - pb):+.1f} points {where}, "
+                     f"{cell(ra)} vs {cell(rb)}, {overlap} ({paper})")
     bar = [r.stem for r in runs if r.d and r.d["config"]["checkpoint"] and "Avg" in rates(r.d)
            and rates(r.d)["Avg"][0] >= 0.8 and min(v[0] for v in rates(r.d).values()) >= 0.6]
     return [*lines, f"- issue 7's bar (average >= 80 %, every suite >= 60 %): met by {', '.join(bar) or 'no row'}", ""]

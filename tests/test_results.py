@@ -65,10 +65,19 @@ def test_ablation_table_numbers_and_not_run_rows(tree):
     assert md.index("| reduced_csd3000_lfm1000 |") > md.index("| XS-VLA: CSD + LFM |")
     budget = row(md.split("How each row was produced")[1], "CSD w/o LFM")
     assert "1500 steps of 3000 (cut short)" in budget[3] and "no latent" in budget[3] and "batch 32" in budget[3]
-    assert "not run (paper, LIBERO: +6.0)" in md  # csd_only - vanilla: vanilla missing
+    assert "not run (paper, LIBERO: +6.0 average)" in md  # csd_only - vanilla: vanilla missing
     assert "82.8" in row(md.split("a different benchmark")[1], "vanilla: no CSD, w/o LFM")
     assert (tree / "results/RESULTS.md").read_text() == "# Results\n\n" + md
 
+
+
+def test_one_suite_claim_compares_that_suite(tree):
+    write(tree / "results/sim/spatial100_6k.json", sim_json({"tabletop_spatial": 3}, TRAIN))
+    write(tree / "results/sim/spatial100_6k_vanilla.json", sim_json({"tabletop_spatial": 1}, TRAIN))
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])
+    assert ("- CSD without LFM, spatial suite, new layouts (spatial100_6k - spatial100_6k_vanilla): +20.0 points "
+            "Spatial, 30 [11, 60] vs 10 [2, 40], intervals overlap (paper, LIBERO: +6.0 average)") in md
+    assert "its training layouts (spatial100_6k_train_layouts - spatial100_6k_vanilla_train_layouts): not run" in md
 
 def test_approach_table_only_for_files_that_record_it(tree):
     md = results.main(["--results", str(tree / "results"), "--readme", ""])
