@@ -301,13 +301,13 @@ def test_learning_curve_presets():
         csd.parse_config(["--eval_every", "-1"])
 
 
-
 def test_bool_flags_alone_mean_true_and_reject_nonsense():
     assert csd.parse_config(["--resume"])[0].resume is True  # as in lfm.py
     assert csd.parse_config(["--resume", "false"])[0].resume is False
     assert csd.parse_config(["--jitter", "0"])[0].jitter is False
     with pytest.raises(SystemExit):
         csd.parse_config(["--resume", "maybe"])
+
 
 def test_learning_curve_records_and_training_undisturbed(tiny_ds, trained, tmp_path):
     on = tmp_path / "on.ckpt"  # `trained` is the same 4 steps with the curve off

@@ -70,7 +70,6 @@ def test_ablation_table_numbers_and_not_run_rows(tree):
     assert (tree / "results/RESULTS.md").read_text() == "# Results\n\n" + md
 
 
-
 def test_one_suite_claim_compares_that_suite(tree):
     write(tree / "results/sim/spatial100_6k.json", sim_json({"tabletop_spatial": 3}, TRAIN))
     write(tree / "results/sim/spatial100_6k_vanilla.json", sim_json({"tabletop_spatial": 1}, TRAIN))
@@ -78,6 +77,7 @@ def test_one_suite_claim_compares_that_suite(tree):
     assert ("- CSD without LFM, spatial suite, new layouts (spatial100_6k - spatial100_6k_vanilla): +20.0 points "
             "Spatial, 30 [11, 60] vs 10 [2, 40], intervals overlap (paper, LIBERO: +6.0 average)") in md
     assert "its training layouts (spatial100_6k_train_layouts - spatial100_6k_vanilla_train_layouts): not run" in md
+
 
 def test_approach_table_only_for_files_that_record_it(tree):
     md = results.main(["--results", str(tree / "results"), "--readme", ""])
