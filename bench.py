@@ -33,12 +33,12 @@ class BenchConfig:
     seed: int = 0             # weights, inputs
 
 
-def parse_args() -> BenchConfig:
+def parse_args(argv=None) -> BenchConfig:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     for f in fields(BenchConfig):
-        kind = (lambda s: s.lower() in ("1", "true", "yes")) if f.type in (bool, "bool") else type(f.default)
-        parser.add_argument(f"--{f.name}", type=kind, default=f.default)
-    return BenchConfig(**vars(parser.parse_args()))
+        kw = dict(type=M.flag_bool, nargs="?", const=True) if f.type in (bool, "bool") else dict(type=type(f.default))
+        parser.add_argument(f"--{f.name}", default=f.default, **kw)
+    return BenchConfig(**vars(parser.parse_args(argv)))
 
 
 def make_batch(policy, B: int, device):

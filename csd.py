@@ -167,25 +167,17 @@ PRESETS = {
 }
 
 
-def _flag_bool(s: str) -> bool:
-    if s.lower() in ("1", "true", "yes", "y"):
-        return True
-    if s.lower() in ("0", "false", "no", "n"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
-
-
 def parse_config(argv=None) -> tuple[CSDConfig, dict]:
     """Flat flags from CSDConfig's fields; the preset fills the fields not given on the command line."""
+    from model import TINY_GEOMETRIES, flag_bool
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     for f in dataclasses.fields(CSDConfig):
         # a bool flag alone means true (`--resume`); `--flag 0` / `--flag false` turns a default-on flag off
-        kw = (dict(type=_flag_bool, nargs="?", const=True) if f.type in (bool, "bool") else dict(type=type(f.default)))
+        kw = (dict(type=flag_bool, nargs="?", const=True) if f.type in (bool, "bool") else dict(type=type(f.default)))
         p.add_argument(f"--{f.name}", default=argparse.SUPPRESS, help=f"(default {f.default!r})", **kw)
     given = vars(p.parse_args(argv))
     preset = given.get("preset", "auto")
     if preset == "auto":
-        from model import TINY_GEOMETRIES
         preset = "tiny" if given.get("vlm", "tiny") in TINY_GEOMETRIES else "paper"
     if preset not in PRESETS:
         raise SystemExit(f"--preset {preset}: expected auto or one of {', '.join(PRESETS)}")

@@ -152,7 +152,7 @@ def _flag_type(hint):
     args = [a for a in typing.get_args(hint) if a is not type(None)]
     base = args[0] if len(args) == 1 else hint
     if base is bool:
-        return lambda s: s.lower() in ("1", "true", "yes", "y")
+        return model.flag_bool
     return base if base in (int, float, str) else None
 
 

@@ -49,6 +49,7 @@ Shape letters: B batch, N cameras, S chunk (suffix tokens), P prefix tokens, L i
 E expert width, A action_dim, Z latent_dim, Hq/Hk query/key-value heads, hd head dim.
 Run: `python -m pytest tests/test_model.py`, `python bench.py --preset tiny`.
 """
+import argparse
 import json
 import math
 import os
@@ -176,6 +177,15 @@ class XSVLAConfig:
 
 
 # ----------------------------------------------------------------------------------------------- backbone
+def flag_bool(s: str) -> bool:
+    """The one true/false parser for every script's bool flags (with nargs="?", const=True a bare flag is true)."""
+    if s.lower() in ("1", "true", "yes", "y"):
+        return True
+    if s.lower() in ("0", "false", "no", "n"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
+
+
 def tiny_corpus(extra_corpus=()) -> list[str]:
     """Fixed training text of the tiny tokenizer: tabletop instructions, the 3x3 labels, chat words, extras."""
     colours = ["red", "green", "blue", "yellow", "orange", "purple", "white", "black"]

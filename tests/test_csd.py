@@ -302,7 +302,7 @@ def test_learning_curve_presets():
 
 
 def test_bool_flags_alone_mean_true_and_reject_nonsense():
-    assert csd.parse_config(["--resume"])[0].resume is True  # as in lfm.py
+    assert csd.parse_config(["--resume"])[0].resume is True  # model.flag_bool, as in lfm.py and bench.py
     assert csd.parse_config(["--resume", "false"])[0].resume is False
     assert csd.parse_config(["--jitter", "0"])[0].jitter is False
     with pytest.raises(SystemExit):

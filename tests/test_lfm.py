@@ -74,6 +74,17 @@ def test_named_budgets_set_steps_and_the_kl_warmup():
         lfm.TrainConfig(budget="3h", preset="paper").resolved()
 
 
+def test_bool_flags_parse_as_in_csd_and_bench():
+    import bench
+    assert lfm.parse_args(["--no_latent"])[0].no_latent is True
+    assert lfm.parse_args(["--no_latent", "false"])[0].no_latent is False
+    assert bench.parse_args(["--train"]).train is True and bench.parse_args(["--train", "0"]).train is False
+    for parse, argv in ((lfm.parse_args, ["--resume", "maybe"]), (lfm.parse_args, ["--freeze_vision", "on"]),
+                        (bench.parse_args, ["--train", "nope"])):
+        with pytest.raises(SystemExit):  # was silently false
+            parse(argv)
+
+
 def test_sampler_is_a_pure_function_of_seed_step_rank():
     a = lfm.StepBatchSampler(20, 3, seed=1, start=0, stop=6)
     b = lfm.StepBatchSampler(20, 3, seed=1, start=4, stop=6)
