@@ -16,7 +16,8 @@ a one-line message naming the file, before anything is written):
     results/csd/<name>/results.json   `python csd.py --eval CKPT --eval_out results/csd/<name>` (csd_eval.py), with its
         confusion_{natural,balanced}.png beside it; "default" first.
     results/latent/latent.json        latent_probe.py: probe_accuracy, chance, majority, n_train, n_test
-        [, state_only_accuracy, checkpoint, command], with latent.png beside it.
+        [, state_only_accuracy, checkpoint, command], with latent.png beside it; results/latent_*/latent.json
+        (other checkpoints' probes) join it in one comparison table.
 Writes:
     results/RESULTS.md                the tables under a "# Results" title (also printed to stdout)
     results/success.png               success per suite per variant, 95 % Wilson intervals as error bars (PIL)
@@ -251,10 +252,11 @@ def load_csd(folder: Path) -> list[tuple[Path, dict]]:
     return [(p, checked(p, lambda d: check_schema(d, CSD_SCHEMA), "a csd_eval.py results file")) for p in paths]
 
 
-def load_latent(folder: Path) -> tuple[Path, dict] | None:
-    p = folder / "latent.json"
+def load_latents(root: Path) -> list[tuple[Path, dict]]:
+    """results/latent/latent.json first (the default policy's), then any results/latent_*/latent.json."""
+    paths = sorted(root.glob("latent*/latent.json"), key=lambda p: (p.parent.name != "latent", p.parent.name))
     schema = {"probe_accuracy": NUM, "chance": NUM}
-    return (p, checked(p, lambda d: check_schema(d, schema), "a latent_probe.py results file")) if p.is_file() else None
+    return [(p, checked(p, lambda d: check_schema(d, schema), "a latent_probe.py results file")) for p in paths]
 
 
 # ----------------------------------------------------------------------------- numbers
@@ -429,10 +431,27 @@ def csd_md(csd: list[tuple[Path, dict]], link) -> list[str]:
     return out
 
 
-def latent_md(latent: tuple[Path, dict] | None, link) -> list[str]:
-    if latent is None:
+def latent_md(latents: list[tuple[Path, dict]], link) -> list[str]:
+    if not latents:
         return ["Latent probe: not run (`python latent_probe.py` writes results/latent/latent.json)", ""]
-    path, d = latent
+    out = latent_detail_md(*latents[0], link)
+    if len(latents) > 1:  # every probed checkpoint side by side
+        num = lambda d, k, f: f(d[k]) if isinstance(d.get(k), (int, float)) and not isinstance(d[k], bool) else "-"
+        rows = [[checkpoint_name(d), num(d, "kl", lambda v: f"{v:.3f}"), num(d, "active_dims", str),
+                 num(d, "probe_accuracy", lambda v: pct(v, 1) + " %"),
+                 num(d, "state_only_accuracy", lambda v: pct(v, 1) + " %"),
+                 num(d, "actions_only_accuracy", lambda v: pct(v, 1) + " %"), link(p)] for p, d in latents]
+        out += table(["checkpoint", "KL (nats)", "active dims", "probe on mu", "state alone", "action chunk alone",
+                      "file"], rows)
+    return out
+
+
+def checkpoint_name(d: dict) -> str:
+    ck = d.get("checkpoint")
+    return Path(ck["path"]).name if isinstance(ck, dict) and "path" in ck else str(ck) if ck else "?"
+
+
+def latent_detail_md(path: Path, d: dict, link) -> list[str]:
     has = lambda k: isinstance(d.get(k), (int, float)) and not isinstance(d.get(k), bool)
     line = (f"Linear probe predicting the operator style from the CVAE posterior means: held-out accuracy "
             f"**{pct(d['probe_accuracy'], 1)} %** against chance {pct(d['chance'], 1)} %")
@@ -543,7 +562,7 @@ def update_readme(path: Path, body: str) -> None:
 def main(argv: list[str] | None = None) -> str:
     cfg = parse_args(argv)
     root = Path(cfg.results)
-    runs, csd, latent = load_sim(root / "sim"), load_csd(root / "csd"), load_latent(root / "latent")
+    runs, csd, latent = load_sim(root / "sim"), load_csd(root / "csd"), load_latents(root)
     root.mkdir(parents=True, exist_ok=True)
     success_png(runs, root / "success.png")
     body = render(runs, csd, latent, root, root)
