@@ -67,7 +67,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 import data
-from teacher import LABELS, OracleTeacher, flip_label, label_frames, load_qwen_teacher
+from teacher import LABELS, LabelStore, OracleTeacher, flip_label, label_frames, load_qwen_teacher
 
 TRAIN_PROMPT = ("Identify the physical object that the instruction asks the robot to manipulate. "
                 "Return exactly one coarse position label from the predefined 3x3 spatial vocabulary.")
@@ -217,7 +217,7 @@ def make_teacher(cfg: CSDConfig, device):
     return load_qwen_teacher(cfg.teacher, device, cfg.teacher_batch, cfg.seed)
 
 
-def labeled(ds, store: data.LabelStore, indices: np.ndarray) -> list[tuple[int, str]]:
+def labeled(ds, store: LabelStore, indices: np.ndarray) -> list[tuple[int, str]]:
     """(dataset index, label) for the accepted annotations among indices."""
     ep, fr = ds.column("episode_index"), ds.column("frame_index")
     out = []
@@ -228,13 +228,13 @@ def labeled(ds, store: data.LabelStore, indices: np.ndarray) -> list[tuple[int, 
     return out
 
 
-def prepare_labels(cfg: CSDConfig, ds, device) -> tuple[data.LabelStore, list, list]:
+def prepare_labels(cfg: CSDConfig, ds, device) -> tuple[LabelStore, list, list]:
     """Label the frames CSD uses (training frames at the stride, all held-out frames) and split them."""
     train_eps, held_eps = select_episodes(ds, cfg)
     tr, he = frame_indices(ds, train_eps, cfg.frame_stride), frame_indices(ds, held_eps, 1)
     teacher = make_teacher(cfg, device) if cfg.teacher == "oracle" else None
     name = teacher.name if teacher else Path(cfg.teacher).name
-    store = data.LabelStore(cfg.labels or data.LabelStore.default_path(ds.root, name)).load()
+    store = LabelStore(cfg.labels or LabelStore.default_path(ds.root, name)).load()
     ep, fr = ds.column("episode_index"), ds.column("frame_index")
     need = np.concatenate([tr, he])
     if any((ep[i], fr[i]) not in store for i in need):
@@ -466,6 +466,9 @@ def open_log(out: Path, resume: bool, start: int) -> Path:
 def curve_frames(cfg: CSDConfig, ds, items, held) -> dict[str, list[dict]]:
     """The learning curve's fixed held-out and training frames (csd_eval.curve_samples); {} when it is off."""
     if cfg.eval_every == 0:
+        return {}
+    if cfg.image_only:  # the student never sees a position label, so its localisation accuracy is 0 by design
+        print("csd: --image_only: no learning curve (--eval_every ignored)")
         return {}
     if not held:
         print("csd: no accepted labels in the held-out episodes: no learning curve (--eval_every ignored)")

@@ -2,8 +2,7 @@
 
 Implements the data side of the paper: the demonstrations both stages train on (Method
 §Stage 2, App. A.2: action chunks A_t = a_{t:t+k} with padded actions past an episode's end
-masked), and stage 1's data pipeline (Method §Stage 1, App. A.1): the label store keyed by
-(episode_index, frame_index), the episode split (paper: 0-79 / 80-99), capped square-root
+masked), and stage 1's data pipeline (Method §Stage 1, App. A.1): the episode split (paper: 0-79 / 80-99), capped square-root
 inverse-frequency sampling weights w_s = min(sqrt(n_max / n_s), 10), horizontal flip and
 photometric jitter with no geometric augmentation.
 
@@ -579,55 +578,6 @@ def photometric_jitter(img, rng: np.random.Generator):
     pil = Image.merge("HSV", (h, s, v)).convert("RGB")
     pil = ImageEnhance.Sharpness(pil).enhance(f["sharpness"])
     return pil if isinstance(img, Image.Image) else np.asarray(pil)
-
-
-LABEL_SCHEMA = pa.schema([("episode_index", pa.int64()), ("frame_index", pa.int64()), ("x", pa.float32()),
-                          ("y", pa.float32()), ("confidence", pa.float32()), ("label", pa.string()), ("teacher", pa.string())])
-
-
-class LabelStore:
-    """Teacher annotations keyed by (episode_index, frame_index): x, y, confidence, label, teacher.
-
-    A parquet file, by default <dataset>/annotations/<teacher>.parquet; images stay in the
-    dataset. label is None for a rejected annotation (so a re-run reuses rejections too)."""
-
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        self.rows: dict[tuple[int, int], dict] = {}
-
-    @staticmethod
-    def default_path(dataset_root: str | Path, teacher: str) -> Path:
-        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in teacher)
-        return Path(dataset_root) / "annotations" / f"{safe}.parquet"
-
-    def load(self) -> "LabelStore":
-        if self.path.exists():
-            for r in _read_parquet(self.path).to_pylist():
-                self.rows[(int(r["episode_index"]), int(r["frame_index"]))] = r
-        return self
-
-    def save(self) -> Path:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        rows = [self.rows[k] for k in sorted(self.rows)]
-        tmp = self.path.with_suffix(".tmp")
-        pq.write_table(pa.Table.from_pylist(rows, schema=LABEL_SCHEMA), tmp)
-        tmp.replace(self.path)
-        return self.path
-
-    def put(self, episode_index: int, frame_index: int, x: float, y: float, confidence: float,
-            label: str | None, teacher: str):
-        self.rows[(int(episode_index), int(frame_index))] = {
-            "episode_index": int(episode_index), "frame_index": int(frame_index), "x": float(x), "y": float(y),
-            "confidence": float(confidence), "label": label, "teacher": teacher}
-
-    def get(self, episode_index: int, frame_index: int) -> dict | None:
-        return self.rows.get((int(episode_index), int(frame_index)))
-
-    def __contains__(self, key) -> bool:
-        return (int(key[0]), int(key[1])) in self.rows
-
-    def __len__(self) -> int:
-        return len(self.rows)
 
 
 # ----------------------------------------------------------------------------- the embedded dataset

@@ -464,8 +464,8 @@ def latent_detail_md(path: Path, d: dict, link) -> list[str]:
     sizes = ", ".join(f"{k} {d[k]}" for k in ("n_train", "n_test") if has(k))
     out = [line + (f" ({sizes})" if sizes else "") + f"; {link(path)}.", ""]
     ck = d.get("checkpoint")
-    ck = (f"`{Path(ck['path']).name}` at step {ck.get('step', '?')} (kl_weight {ck.get('kl_weight', '?')})"
-          if isinstance(ck, dict) and "path" in ck else f"`{ck}`")
+    ck = f"`{checkpoint_name(d)}`" + (f" at step {ck.get('step', '?')} (kl_weight {ck.get('kl_weight', '?')})"
+                                      if isinstance(ck, dict) and "path" in ck else "")
     source = [f"checkpoint {ck}" if "checkpoint" in d else "", f"command {code(d['command'])}"
               if "command" in d else ""]
     out += [f"Source: {', '.join(x for x in source if x)}.", ""] if any(source) else []

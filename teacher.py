@@ -2,7 +2,7 @@
 
 A teacher gives, for one frame and its instruction, the image-plane center (x, y) in [0, 1000] of the object the
 robot should manipulate next and a confidence c; `label_frames` keeps c >= 0.5 and quantises the center to one of
-the nine LABELS, storing everything in a data.LabelStore keyed by (episode_index, frame_index), so a re-run with
+the nine LABELS, storing everything in a LabelStore (a parquet file) keyed by (episode_index, frame_index), so a re-run with
 the same teacher reuses it. Two teachers:
 
 - `OracleTeacher` (the embedded default): the simulator's recorded annotation.target_center / target_visible,
@@ -23,6 +23,8 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import torch
 from tqdm import tqdm
 
@@ -217,8 +219,58 @@ def load_qwen_teacher(name_or_path: str, device: torch.device, batch_size: int =
     return QwenTeacher(model, proc, Path(name_or_path).name, batch_size=batch_size, seed=seed)
 
 
-def label_frames(ds, teacher, indices: np.ndarray, store: data.LabelStore, image_key: str,
-                 min_confidence: float = 0.5, flush_every: int = 2000) -> data.LabelStore:
+# ----------------------------------------------------------------------------- the label store
+LABEL_SCHEMA = pa.schema([("episode_index", pa.int64()), ("frame_index", pa.int64()), ("x", pa.float32()),
+                          ("y", pa.float32()), ("confidence", pa.float32()), ("label", pa.string()), ("teacher", pa.string())])
+
+
+class LabelStore:
+    """Teacher annotations keyed by (episode_index, frame_index): x, y, confidence, label, teacher.
+
+    A parquet file, by default <dataset>/annotations/<teacher>.parquet; images stay in the
+    dataset. label is None for a rejected annotation (so a re-run reuses rejections too)."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.rows: dict[tuple[int, int], dict] = {}
+
+    @staticmethod
+    def default_path(dataset_root: str | Path, teacher: str) -> Path:
+        safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in teacher)
+        return Path(dataset_root) / "annotations" / f"{safe}.parquet"
+
+    def load(self) -> "LabelStore":
+        if self.path.exists():
+            for r in data._read_parquet(self.path).to_pylist():
+                self.rows[(int(r["episode_index"]), int(r["frame_index"]))] = r
+        return self
+
+    def save(self) -> Path:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        rows = [self.rows[k] for k in sorted(self.rows)]
+        tmp = self.path.with_suffix(".tmp")
+        pq.write_table(pa.Table.from_pylist(rows, schema=LABEL_SCHEMA), tmp)
+        tmp.replace(self.path)
+        return self.path
+
+    def put(self, episode_index: int, frame_index: int, x: float, y: float, confidence: float,
+            label: str | None, teacher: str):
+        self.rows[(int(episode_index), int(frame_index))] = {
+            "episode_index": int(episode_index), "frame_index": int(frame_index), "x": float(x), "y": float(y),
+            "confidence": float(confidence), "label": label, "teacher": teacher}
+
+    def get(self, episode_index: int, frame_index: int) -> dict | None:
+        return self.rows.get((int(episode_index), int(frame_index)))
+
+    def __contains__(self, key) -> bool:
+        return (int(key[0]), int(key[1])) in self.rows
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+
+def label_frames(ds, teacher, indices: np.ndarray, store: LabelStore, image_key: str,
+                 min_confidence: float = 0.5, flush_every: int = 2000) -> LabelStore:
     """Annotate the frames not yet in the store (a re-run with the same teacher reuses it); accept c >= 0.5."""
     ep, fr = ds.column("episode_index"), ds.column("frame_index")
     todo = np.array([i for i in indices if (ep[i], fr[i]) not in store], dtype=np.int64)

@@ -200,12 +200,12 @@ def test_qwen_teacher_tiny_end_to_end(tiny_ds, tmp_path):
                                                          [ds.tasks[0]] * 3)  # greedy: deterministic
     canned = iter(['{"x": 900, "y": 100, "confidence": 0.8}', '{"x": 10, "y": 10, "confidence": 0.2}', "garbage"] * 10)
     qwen.generate = lambda images, instr: [next(canned) for _ in images]  # what a real teacher might print
-    store = data.LabelStore(tmp_path / "labels.parquet")
+    store = teacher.LabelStore(tmp_path / "labels.parquet")
     teacher.label_frames(ds, qwen, np.arange(6), store, data.LIBERO_IMAGE_KEYS[0])
     rows = [store.get(0, f) for f in range(6)]
     assert [r["label"] for r in rows] == ["top right", None, None] * 2  # c >= 0.5 kept, low c and garbage rejected
     assert rows[0]["teacher"] == "qwen" and qwen.reasons["no_json"] == 2
-    reloaded = data.LabelStore(tmp_path / "labels.parquet").load()
+    reloaded = teacher.LabelStore(tmp_path / "labels.parquet").load()
     assert len(reloaded) == 6 and reloaded.get(0, 0)["x"] == 900
 
 
@@ -301,6 +301,15 @@ def test_learning_curve_presets():
         csd.parse_config(["--eval_every", "-1"])
 
 
+def test_image_only_has_no_learning_curve(tiny_ds):
+    ds = data.LeRobotDataset(tiny_ds)
+    cfg = csd.CSDConfig(dataset=str(tiny_ds), eval_every=3, eval_every_frames=4)
+    _, items, held = csd.prepare_labels(cfg, ds, torch.device("cpu"))
+    assert len(csd.curve_frames(cfg, ds, items, held)["heldout"]) == 4
+    cfg.image_only = True  # it never sees a position label: localisation accuracy would be 0 by construction
+    assert csd.curve_frames(cfg, ds, items, held) == {}
+
+
 def test_bool_flags_alone_mean_true_and_reject_nonsense():
     assert csd.parse_config(["--resume"])[0].resume is True  # model.flag_bool, as in lfm.py and bench.py
     assert csd.parse_config(["--resume", "false"])[0].resume is False
@@ -343,3 +352,17 @@ def test_curve_point_scores_fixed_frames_and_restores_training_state(tiny_ds, tr
     raw = csd_eval.predict(vlm, proc, ds, samples["heldout"], cfg, torch.device("cpu"), "check")
     refs = [r["label"] for r in samples["heldout"]]
     assert rec["heldout_micro"] == round(csd_eval.score(refs, [csd.parse_label(t) for t in raw])["micro"], 4)
+
+
+def test_label_store_round_trip(tmp_path):
+    path = teacher.LabelStore.default_path(tmp_path / "ds", "Qwen/Qwen3-VL-4B-Instruct")
+    assert path == tmp_path / "ds/annotations/Qwen_Qwen3-VL-4B-Instruct.parquet"
+    store = teacher.LabelStore(path)
+    store.put(3, 10, 100.0, 900.0, 0.9, "bottom left", "oracle")
+    store.put(0, 5, 500.0, 500.0, 0.2, None, "oracle")  # rejected: kept so a re-run skips it
+    store.save()
+    back = teacher.LabelStore(path).load()
+    assert len(back) == 2 and (3, 10) in back and (1, 1) not in back
+    assert back.get(3, 10) == {"episode_index": 3, "frame_index": 10, "x": 100.0, "y": 900.0,
+                               "confidence": pytest.approx(0.9), "label": "bottom left", "teacher": "oracle"}
+    assert back.get(0, 5)["label"] is None and back.get(9, 9) is None

@@ -287,16 +287,3 @@ def test_photometric_jitter_changes_colours_not_geometry():
         assert abs(ys.mean() - 19.5) < 0.5 and abs(xs.mean() - 47.5) < 0.5
         assert ys.min() >= 9 and ys.max() <= 30 and xs.min() >= 39 and xs.max() <= 56
 
-
-def test_label_store_round_trip(tmp_path):
-    path = data.LabelStore.default_path(tmp_path / "ds", "Qwen/Qwen3-VL-4B-Instruct")
-    assert path == tmp_path / "ds/annotations/Qwen_Qwen3-VL-4B-Instruct.parquet"
-    store = data.LabelStore(path)
-    store.put(3, 10, 100.0, 900.0, 0.9, "bottom left", "oracle")
-    store.put(0, 5, 500.0, 500.0, 0.2, None, "oracle")  # rejected: kept so a re-run skips it
-    store.save()
-    back = data.LabelStore(path).load()
-    assert len(back) == 2 and (3, 10) in back and (1, 1) not in back
-    assert back.get(3, 10) == {"episode_index": 3, "frame_index": 10, "x": 100.0, "y": 900.0,
-                               "confidence": pytest.approx(0.9), "label": "bottom left", "teacher": "oracle"}
-    assert back.get(0, 5)["label"] is None and back.get(9, 9) is None
