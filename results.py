@@ -108,7 +108,12 @@ CLAIMS = (  # (row a, row b, what a - b measures, column compared, the paper's p
     ("spatial100_6k", "spatial100_6k_vanilla", "CSD without LFM, spatial suite, new layouts", "Spatial",
      ("csd_only", "vanilla")),
     ("spatial100_6k_latent_train_layouts", "spatial100_6k_train_layouts",
-     "LFM with CSD, spatial suite, its training layouts", "Spatial", ("xsvla", "csd_only")))
+     "LFM with CSD, spatial suite, its training layouts", "Spatial", ("xsvla", "csd_only")),
+    # the same with 64 image tokens per camera and the 69.6 % student csd_tiny64_12k.ckpt
+    ("spatial100_6k_tiny64csd_train_layouts", "spatial100_6k_tiny64_vanilla_train_layouts",
+     "CSD without LFM, spatial suite, 64 image tokens, its training layouts", "Spatial", ("csd_only", "vanilla")),
+    ("spatial100_6k_tiny64csd", "spatial100_6k_tiny64_vanilla", "CSD without LFM, spatial suite, 64 image tokens, "
+     "new layouts", "Spatial", ("csd_only", "vanilla")))
 _SCORE = {"n": int, "correct": int, "micro": NUM, "macro": NUM, "per_class": {str: {"n": int, "correct": int}}}
 CSD_SCHEMA = {"checkpoint": str, "manifests": {str: {"n": int, "majority_label": str, "model": _SCORE,
                                                       "majority": _SCORE, "untrained": _SCORE}}}
@@ -315,7 +320,9 @@ def training(d: dict) -> str:
         return f"not recorded in {ckpt.get('path')}"
     steps, done = tc.get("steps"), tc.get("step", tc.get("steps"))
     hold = tc.get("holdout_frac", 0.1)
-    parts = [f"preset {tc.get('preset')}", f"init {tc.get('init')}", f"data {tc.get('dataset')}"
+    vlm = (ckpt.get("model_config") or {}).get("vlm")  # a named geometry (--vlm tiny64) when it is not the init
+    init = f"init {tc.get('init')}" + (f" (vlm {vlm})" if vlm not in (None, "tiny", tc.get("init")) else "")
+    parts = [f"preset {tc.get('preset')}", init, f"data {tc.get('dataset')}"
              + ("" if hold == 0.1 else f" (holdout_frac {hold})"), "no latent" if tc.get("no_latent") else "latent",
              f"{done} steps" + (f" of {steps} (cut short)" if done != steps else ""),
              f"batch {tc.get('batch_size')}" + (f" x {tc['world_size']} ranks" if tc.get("world_size", 1) > 1 else ""),

@@ -70,6 +70,16 @@ def test_ablation_table_numbers_and_not_run_rows(tree):
     assert (tree / "results/RESULTS.md").read_text() == "# Results\n\n" + md
 
 
+def test_training_names_a_backbone_geometry_only_when_the_init_does_not():
+    d = sim_json({"tabletop_spatial": 1}, {**TRAIN, "init": "none"})
+    assert "init none," in results.training(d)
+    d["config"]["checkpoint"]["model_config"] = {"vlm": "tiny64"}  # lfm.py --init none --vlm tiny64
+    assert "init none (vlm tiny64)," in results.training(d)
+    d = sim_json({"tabletop_spatial": 1}, TRAIN)
+    d["config"]["checkpoint"]["model_config"] = {"vlm": "csd.ckpt"}  # the backbone came from the init
+    assert "init csd.ckpt," in results.training(d) and "(vlm" not in results.training(d)
+
+
 def test_one_suite_claim_compares_that_suite(tree):
     write(tree / "results/sim/spatial100_6k.json", sim_json({"tabletop_spatial": 3}, TRAIN))
     write(tree / "results/sim/spatial100_6k_vanilla.json", sim_json({"tabletop_spatial": 1}, TRAIN))
