@@ -2,9 +2,10 @@
 
 Implements the data side of the paper: the demonstrations both stages train on (Method
 §Stage 2, App. A.2: action chunks A_t = a_{t:t+k} with padded actions past an episode's end
-masked), and stage 1's data pipeline (Method §Stage 1, App. A.1): the episode split (paper: 0-79 / 80-99), capped square-root
-inverse-frequency sampling weights w_s = min(sqrt(n_max / n_s), 10), horizontal flip and
-photometric jitter with no geometric augmentation.
+masked), and stage 1's data pipeline (Method §Stage 1, App. A.1): the episode split (paper:
+0-79 / 80-99), capped square-root inverse-frequency sampling weights
+w_s = min(sqrt(n_max / n_s), 10), horizontal flip and photometric jitter with no geometric
+augmentation. The teacher labels and their store are in teacher.py.
 
 Format: LeRobot v3.0 written with pyarrow alone (lerobot does not install beside this
 stack): meta/info.json, meta/tasks.parquet (indexed by the task string, as pandas writes
@@ -199,7 +200,8 @@ def resolve_dataset(root_or_repo_id: str | Path) -> Path:
                            f"Hugging Face hub ({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
 
 
-def _read_parquet(path: Path) -> pa.Table:
+def read_parquet(path: Path) -> pa.Table:
+    """A parquet table, or one DatasetError naming the file (missing, truncated, corrupt)."""
     if not path.exists():
         raise DatasetError(f"missing file {path}")
     try:
@@ -268,7 +270,7 @@ class LeRobotDataset:
 
     # -- loading
     def _load_v3(self) -> pa.Table:
-        tasks = _read_parquet(self.root / "meta/tasks.parquet")
+        tasks = read_parquet(self.root / "meta/tasks.parquet")
         name = "task" if "task" in tasks.column_names else "__index_level_0__"
         if name not in tasks.column_names:
             raise DatasetError(f"{self.root / 'meta/tasks.parquet'}: no task string column")
@@ -277,7 +279,7 @@ class LeRobotDataset:
         ep_files = sorted((self.root / "meta/episodes").glob("chunk-*/file-*.parquet"))
         if not ep_files:
             raise DatasetError(f"{self.root / 'meta/episodes'}: no episode metadata files")
-        self.episodes = sorted((r for f in ep_files for r in _read_parquet(f).to_pylist()), key=lambda r: r["episode_index"])
+        self.episodes = sorted((r for f in ep_files for r in read_parquet(f).to_pylist()), key=lambda r: r["episode_index"])
         files = sorted((self.root / "data").glob("chunk-*/file-*.parquet"))
         if not files:
             raise DatasetError(f"{self.root / 'data'}: no data parquet files")
@@ -297,7 +299,7 @@ class LeRobotDataset:
     def _concat(self, files: list[Path]) -> pa.Table:
         tables = []
         for f in files:
-            t = _read_parquet(f)
+            t = read_parquet(f)
             for k, feat in self.features.items():
                 if feat.get("dtype") != "video" and k not in t.column_names:
                     raise DatasetError(f"{f}: column for feature '{k}' is missing (info.json declares it)")

@@ -2,8 +2,8 @@
 
 A teacher gives, for one frame and its instruction, the image-plane center (x, y) in [0, 1000] of the object the
 robot should manipulate next and a confidence c; `label_frames` keeps c >= 0.5 and quantises the center to one of
-the nine LABELS, storing everything in a LabelStore (a parquet file) keyed by (episode_index, frame_index), so a re-run with
-the same teacher reuses it. Two teachers:
+the nine LABELS, storing everything in a LabelStore (one parquet file) keyed by (episode_index, frame_index), so a
+re-run with the same teacher reuses it. Two teachers:
 
 - `OracleTeacher` (the embedded default): the simulator's recorded annotation.target_center / target_visible,
   ground truth standing in for a VLM; `noise` p replaces a fraction p of labels with a wrong one, as a real teacher
@@ -221,7 +221,8 @@ def load_qwen_teacher(name_or_path: str, device: torch.device, batch_size: int =
 
 # ----------------------------------------------------------------------------- the label store
 LABEL_SCHEMA = pa.schema([("episode_index", pa.int64()), ("frame_index", pa.int64()), ("x", pa.float32()),
-                          ("y", pa.float32()), ("confidence", pa.float32()), ("label", pa.string()), ("teacher", pa.string())])
+                          ("y", pa.float32()), ("confidence", pa.float32()), ("label", pa.string()),
+                          ("teacher", pa.string())])
 
 
 class LabelStore:
@@ -241,7 +242,7 @@ class LabelStore:
 
     def load(self) -> "LabelStore":
         if self.path.exists():
-            for r in data._read_parquet(self.path).to_pylist():
+            for r in data.read_parquet(self.path).to_pylist():
                 self.rows[(int(r["episode_index"]), int(r["frame_index"]))] = r
         return self
 
