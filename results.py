@@ -32,8 +32,10 @@ written and again here when it is read):
                                    "steps_per_episode": float, "episodes": int,
                                    "results": [{"episode": int, "seed": int, "init_state": int, "steps": int,
                                                 "success": bool, "reason": str, "error": str | null,
-                                                "reached": str | null, "target_cm": float | null}]}]}},
-                        "approach": null | {"target": int, "other": int, "none": int, "median_target_cm": float}}},
+                                                "reached": str | null, "target_cm": float | null,
+                                                "grasp": str | null, "low_cm": float | null}]}]}},
+                        "approach": null | {"target": int, "other": int, "none": int, "median_target_cm": float,
+                                            "grasp": {stage: int} (pick tasks' episodes; newer files)}}},
      "average": float,                       # mean of the suites' success rates (the paper's "Avg.")
      "config": {"command": str, "eval": {...flags...}, "world_size": int, "versions": {...},
                 "checkpoint": null | {"path": str, "model_config": {...}, "train_config": {...} | null}},
@@ -150,7 +152,9 @@ def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
 EPISODE_SCHEMA = {"episode": int, "seed": int, "init_state": int, "steps": int, "success": bool, "reason": str,
                   "error": NULLSTR}
 REACHED = ("target", "other", "none")  # env.approach()["reached"] values, in table order
-EPISODE_OPTIONAL = {"reached": NULLSTR, "target_cm": (int, float, type(None))}  # tabletop approach (newer files)
+GRASP_STAGES = ("far", "over", "closed", "pinched", "lifted")  # tabletop.GRASP_STAGES, in table order
+EPISODE_OPTIONAL = {"reached": NULLSTR, "target_cm": (int, float, type(None)),  # tabletop approach (newer files)
+                    "grasp": NULLSTR, "low_cm": (int, float, type(None))}  # and its grasp stage (newer still)
 TASK_SCHEMA = {"task_id": int, "instruction": str, "success": NUM, "steps_per_episode": NUM, "episodes": int,
                "results": [EPISODE_SCHEMA]}
 SUITE_SCHEMA = {"success": NUM, "ci95": [NUM], "steps_per_episode": NUM, "episodes": int, "failures": {str: int},
@@ -200,6 +204,9 @@ def validate_results(d: dict) -> None:
         if a is not None and (not isinstance(a, dict) or sum(a.get(k, -1) for k in REACHED)
                               != len(eps)):
             raise ValueError(f"results.suites.{name}.approach: does not count every episode")
+        g = (a or {}).get("grasp")
+        if g is not None and sum(g.get(k, 0) for k in GRASP_STAGES) != sum(ep.get("grasp") is not None for ep in eps):
+            raise ValueError(f"results.suites.{name}.approach.grasp: does not count every pick episode")
     if d["suites"] and abs(d["average"] - sum(s["success"] for s in d["suites"].values()) / len(d["suites"])) > 1e-9:
         raise ValueError("results.average: not the mean of the suites' success rates")
 
@@ -221,6 +228,9 @@ def format_table(d: dict) -> str:
             a, cm = s["approach"], s["approach"]["median_target_cm"]
             lines.append(f"  first object reached: target {a['target']}, other {a['other']}, none {a['none']}; "
                          f"median closest approach to the target " + ("n/a" if cm is None else f"{cm:.1f} cm"))
+        if (s.get("approach") or {}).get("grasp"):
+            lines.append("  grasp of the target (pick episodes): " +
+                         ", ".join(f"{k} {s['approach']['grasp'][k]}" for k in GRASP_STAGES))
     tm = d["timing"]
     lines.append(f"\naverage success over {len(d['suites'])} suite(s): {d['average']:.3f}   "
                  f"wall {tm['wall_s']:.0f} s (policy {tm['policy_s']:.0f} s, simulator {tm['sim_s']:.0f} s, "
@@ -373,6 +383,22 @@ def approach_md(runs: list[Run]) -> list[str]:
                   "median closest approach to the named object (cm)"], rows)
 
 
+def grasp_md(runs: list[Run]) -> list[str]:
+    """How far the grasp of the named object got (pick tasks), for the rows that recorded it."""
+    rows = []
+    for r in (r for r in runs if r.d and any((s.get("approach") or {}).get("grasp") for s in r.d["suites"].values())):
+        eps = [ep for s in r.d["suites"].values() for t in s["tasks"] for ep in t["results"] if ep.get("grasp")]
+        low = [ep["low_cm"] for ep in eps if ep.get("low_cm") is not None]
+        rows.append([r.label, str(len(eps)), *(f"{pct(sum(ep['grasp'] == k for ep in eps) / len(eps))} %"
+                                               for k in GRASP_STAGES),
+                     f"{statistics.median(low):.1f}" if low else "n/a"])
+    if not rows:
+        return ["No results file records the grasp stages yet (re-run sim_eval.py on a checkpoint to record them).", ""]
+    return table(["variant", "pick episodes", "never lowered over it", "lowered, never closed there",
+                  "closed there, not pinched", "pinched, not lifted", "lifted",
+                  "median lowest eef height over it (cm)"], rows)
+
+
 def paper_md() -> list[str]:
     fmt = lambda v, f="{:.1f}": "-" if v is None else f.format(v)
     rows = [[VARIANTS[k], v[0], *(fmt(x) for x in v[1:6]), fmt(v[6], "{:.2f}")] for k, v in PAPER_LIBERO.items()]
@@ -505,6 +531,9 @@ def render(runs, csd, latent, results_dir: Path, base: Path) -> str:
         "An object counts as reached when the gripper is within 3 cm of its center horizontally (7 cm for push "
         "tasks) and lowered below pregrasp height; the closest approach is measured while lowered.", "",
         *approach_md(runs),
+        "How far the grasp of the named object (the first sub-task's) got, in the pick tasks (all but push): lowered "
+        "within 3 cm of it, the gripper commanded closed there, both fingers on it, lifted 2.5 cm. The expert grasps "
+        "with the eef 5 cm above the object's base.", "", *grasp_md(runs),
         "### Paper, LIBERO — a different benchmark (Tables 1 and 2)", "", *paper_md(),
         "### Claims, embedded suite against the paper", "", *claims_md(runs),
         "### CSD diagnostics (App. B) beside the paper's", "", *csd_md(csd, link),

@@ -29,7 +29,8 @@ Protocol (choices where the paper is silent, with their source):
   LIBERO has no such analysis: "timeout".
 - Approach (tabletop only; issue 7's grounding question): per episode env.approach() -- which object the gripper
   reached first ("target" = the first sub-task's object, "other", "none") and its closest approach to the target
-  in cm; per suite the counts and the median. LIBERO episodes record null.
+  in cm; for pick tasks how far the grasp of that object got (tabletop.GRASP_STAGES: far / over / closed /
+  pinched / lifted) and the lowest eef height over it; per suite the counts and the median. LIBERO records null.
 - --demo_layouts DATASET (tabletop only): episode e of a task replays the layout of that task's e-th recorded
   demonstration in DATASET (its first episodes, inside lfm.py's training split) instead of init state e: does the
   policy solve the layouts it was trained on? (init_state is then -1 in the records.)
@@ -72,7 +73,7 @@ import data
 import expert
 import tabletop
 from libero_env import LIBERO_STEP_LIMITS, LiberoEnv, import_libero, libero_task_names
-from results import EPISODE_OPTIONAL, EPISODE_SCHEMA, REACHED, format_table, validate_results, wilson
+from results import EPISODE_OPTIONAL, EPISODE_SCHEMA, GRASP_STAGES, REACHED, format_table, validate_results, wilson
 
 POLICIES = ("model", "expert", "random")
 
@@ -407,7 +408,7 @@ def run_job(job: dict) -> dict:
     cfg, policy = _W["cfg"], _W["policy"]
     s, t, e = job["suite"], job["task_id"], job["episode"]
     res = {**job, "steps": 0, "success": False, "reason": "other", "error": None, "reached": None, "target_cm": None,
-           "_policy_s": 0.0, "_sim_s": 0.0}
+           "grasp": None, "low_cm": None, "_policy_s": 0.0, "_sim_s": 0.0}
     t0 = time.perf_counter()
     try:
         env = _get_env(s, t)
@@ -545,11 +546,15 @@ def summarize(cfg: EvalConfig, results: list[dict], config: dict, timing: dict) 
 
 
 def approach_summary(rs: list[dict]) -> dict | None:
-    """Counts of the first object reached and the median closest approach to the target (tabletop only)."""
+    """Counts of the first object reached and the median closest approach to the target (tabletop only); for the
+    pick tasks (newer files) how far the grasp of the target got, as counts per GRASP_STAGES."""
     if not rs or any(r.get("reached") is None for r in rs):
         return None
     cms = [r["target_cm"] for r in rs if r["target_cm"] is not None]
     out = {k: sum(r["reached"] == k for r in rs) for k in REACHED}
+    grasp = [r["grasp"] for r in rs if r.get("grasp") is not None]
+    if grasp:
+        out["grasp"] = {k: grasp.count(k) for k in GRASP_STAGES}
     return {**out, "median_target_cm": float(np.median(cms)) if cms else None}
 
 

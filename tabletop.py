@@ -65,6 +65,7 @@ COLORS = {"red": (0.9, 0.08, 0.08), "green": (0.1, 0.75, 0.15), "blue": (0.1, 0.
 EXPERT_STYLES = ("left_low_fast", "right_mid", "top_high_slow")
 REACH_XY, REACH_PUSH, REACH_Z = 0.03, HALF + 0.025, 2 * HALF + 0.035  # approach analysis: eef within 3 cm of the
 # object center (7 cm for push tasks: the expert pushes from behind), below pregrasp height above its base
+GRASP_STAGES = ("far", "over", "closed", "pinched", "lifted")  # how far the grasp of the first sub-task's object got
 STEP_LIMITS = {"tabletop_spatial": 250, "tabletop_object": 250, "tabletop_goal": 250, "tabletop_long": 500}
 
 
@@ -368,6 +369,7 @@ class TabletopEnv(gymnasium.Env):
         self.steps, self.subtask, self.first_lifted, self.first_touched = 0, 0, None, None
         self.held_target, self._success = False, False
         self.first_reached, self.closest_target = None, np.inf
+        self.grip, self.grasp_stage, self.lowest_over = -1.0, 0, np.inf
         return self._obs(), self._info()
 
     def step(self, action):
@@ -378,6 +380,7 @@ class TabletopEnv(gymnasium.Env):
         d = self.data
         goal = np.clip(d.qpos[:3] + a[:3] * ACTION_SCALE_M, EEF_LOW, EEF_HIGH)
         finger = FINGER_OPEN * (1.0 - a[6]) / 2.0
+        self.grip = float(a[6])
         d.ctrl[:] = [*goal, d.qpos[3] + a[5] * ACTION_SCALE_YAW, finger, finger]  # a[3], a[4] ignored
         mujoco.mj_step(self.model, d, nstep=SUBSTEPS)
         self.steps += 1
@@ -491,35 +494,47 @@ class TabletopEnv(gymnasium.Env):
             self.first_lifted, self.first_touched, self.held_target = None, None, False
         if self.first_touched is None and touching:
             self.first_touched = next(iter(touching))
-        self._track_approach()
+        self._track_approach(touching)
         held = self.grasped()
         if held is not None and self.data.xpos[self.body[held]][2] > HALF + 0.025:
             self.first_lifted = self.first_lifted or held
             self.held_target = self.held_target or held == self.target_name()
 
-    def _track_approach(self):
+    def _track_approach(self, touching):
         """Where the gripper went, for the grounding analysis: the first object whose center came within REACH_XY
         of the eef (horizontally; REACH_PUSH for push tasks) while the eef was below REACH_Z above its base, and the
-        closest horizontal approach to the first sub-task's object while that low. Judged on current positions."""
+        closest horizontal approach to the first sub-task's object while that low. Judged on current positions.
+        For a pick (every kind but push) also how far the grasp of that object got (GRASP_STAGES: lowered over it
+        within REACH_XY, the gripper commanded closed (> 0) there, pinched by both fingers, lifted 2.5 cm) and the
+        lowest eef height above its base while within REACH_XY."""
         (kind, first, _), eef = self.task.subtasks[0], self.data.qpos[:3]
         reach = REACH_PUSH if kind == "push" else REACH_XY
         for n in self.names:
             p = self.data.xpos[self.body[n]]
+            dist = float(np.linalg.norm(eef[:2] - p[:2]))
+            if n == first and dist < REACH_XY:
+                self.lowest_over = min(self.lowest_over, eef[2] - p[2] + HALF)
             if eef[2] - p[2] + HALF > REACH_Z:
                 continue
-            dist = float(np.linalg.norm(eef[:2] - p[:2]))
             if n == first:
                 self.closest_target = min(self.closest_target, dist)
+                if dist < REACH_XY:
+                    self.grasp_stage = max(self.grasp_stage, 2 if self.grip > 0 else 1)
             if self.first_reached is None and dist < reach:
                 self.first_reached = n
+        if len(touching.get(first, ())) == 2:  # pinched; lifted as in first_lifted
+            self.grasp_stage = max(self.grasp_stage, 4 if self.data.xpos[self.body[first]][2] > HALF + 0.025 else 3)
 
     def approach(self):
         """{"reached": "target" | "other" | "none", "target_cm": closest approach to the first sub-task's object in
-        cm (null if the eef never came low)}: did the arm go to the named object first (grounding)?"""
-        first = self.task.subtasks[0][1]
+        cm (null if the eef never came low), "grasp": a GRASP_STAGES name (null for push tasks), "low_cm": the
+        lowest eef height above that object's base while within REACH_XY of it, in cm (null if never; the expert
+        grasps at GRASP_Z = 5 cm)}: did the arm go to the named object first (grounding), and did it grasp it?"""
+        kind, first, _ = self.task.subtasks[0]
         reached = "none" if self.first_reached is None else "target" if self.first_reached == first else "other"
-        cm = None if not np.isfinite(self.closest_target) else round(100 * self.closest_target, 2)
-        return {"reached": reached, "target_cm": cm}
+        cm = lambda v: None if not np.isfinite(v) else round(100 * float(v), 2)
+        return {"reached": reached, "target_cm": cm(self.closest_target),
+                "grasp": None if kind == "push" else GRASP_STAGES[self.grasp_stage], "low_cm": cm(self.lowest_over)}
 
     def failure_reason(self):
         """'none' on success; else the first thing that went wrong, judged on the current sub-task's target."""

@@ -1,6 +1,7 @@
 """results.py: table numbers, "not run" rows, malformed files, the README block, the figure, failure fractions."""
 import dataclasses
 import json
+import statistics
 
 import pytest
 from PIL import Image
@@ -11,7 +12,8 @@ import sim_eval
 REASONS = ("wrong_object", "nothing_grasped", "dropped", "timeout")  # timeout counts as "other"
 
 
-def sim_json(successes: dict[str, int], train_config: dict | None = None, n: int = 10, approach: bool = False) -> dict:
+def sim_json(successes: dict[str, int], train_config: dict | None = None, n: int = 10, approach: bool = False,
+             grasp: bool = False) -> dict:
     """What sim_eval.py --json writes for n episodes of task 0 per suite, built with sim_eval.summarize itself."""
     suite = next(iter(successes)) if len(successes) == 1 else "tabletop_all"
     cfg = sim_eval.EvalConfig(suite=suite, policy="model" if train_config else "random", episodes_per_task=n)
@@ -22,6 +24,11 @@ def sim_json(successes: dict[str, int], train_config: dict | None = None, n: int
         for ep in eps:
             ep["reached"] = "target" if ep["success"] else ("other", "none")[ep["episode"] % 2]
             ep["target_cm"] = None if ep["reached"] == "none" else float(ep["episode"])
+    if grasp:  # newer still: successes lifted it; failures cycle through the other stages; the long suite is push
+        for ep in eps:
+            pick = ep["suite"] != "tabletop_long"
+            ep["grasp"] = None if not pick else "lifted" if ep["success"] else results.GRASP_STAGES[ep["episode"] % 4]
+            ep["low_cm"] = None if not pick or ep["grasp"] == "far" else 5.0 + ep["episode"]
     ckpt = {"path": "/x/lfm.ckpt", "model_config": {}, "train_config": train_config} if train_config else None
     config = {"command": "sim_eval.py --ckpt lfm.ckpt --json results/sim/x.json", "eval": dataclasses.asdict(cfg),
               "world_size": 1, "versions": {}, "checkpoint": ckpt}
@@ -101,6 +108,25 @@ def test_approach_table_only_for_files_that_record_it(tree):
     d = sim_json(ALL, TRAIN, approach=True)
     d["suites"]["tabletop_goal"]["approach"]["none"] += 1
     with pytest.raises(ValueError, match="approach: does not count every episode"):
+        results.validate_results(d)
+
+
+def test_grasp_table_counts_the_pick_episodes_stage_by_stage(tree):
+    write(tree / "results/sim/xsvla.json", sim_json(ALL, TRAIN, approach=True))
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])
+    assert "No results file records the grasp stages yet" in md  # files with the approach but no grasp
+    write(tree / "results/sim/xsvla.json", sim_json(ALL, TRAIN, approach=True, grasp=True))
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])
+    cells = row(md.split("How far the grasp")[1], "XS-VLA: CSD + LFM")
+    picks = {s: k for s, k in ALL.items() if s != "tabletop_long"}  # 30 pick episodes, 13 lifted by success
+    fails = [e % 4 for k in picks.values() for e in range(k, 10)]
+    want = [fails.count(i) + (13 if i == 4 else 0) for i in range(5)]
+    assert cells[1] == "30" and cells[2:7] == [f"{100 * w / 30:.0f} %" for w in want]
+    low = sorted(5.0 + e for k in picks.values() for e in range(10) if e < k or e % 4)
+    assert float(cells[7]) == pytest.approx(statistics.median(low), abs=0.05)
+    d = sim_json(ALL, TRAIN, approach=True, grasp=True)
+    d["suites"]["tabletop_goal"]["approach"]["grasp"]["far"] += 1
+    with pytest.raises(ValueError, match="grasp: does not count every pick episode"):
         results.validate_results(d)
 
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import expert as E
+import results
 import tabletop as T
 
 
@@ -102,15 +103,39 @@ def test_failure_reasons_wrong_object_and_dropped():
 def test_approach_names_the_object_reached_first():
     env = T.make_env("tabletop_object", 0, render=False)  # "put the red cube in the basket"
     env.reset(options={"init_state": 2})
-    assert env.approach() == {"reached": "none", "target_cm": None}  # the gripper starts high
+    assert env.approach() == {"reached": "none", "target_cm": None, "grasp": "far", "low_cm": None}  # starts high
     expert = E.ScriptedExpert(1, seed=0)
     expert.reset(env)
     run(env, expert.act)
-    assert env.approach()["reached"] == "target" and env.approach()["target_cm"] < 1.0
+    a = env.approach()
+    assert a["reached"] == "target" and a["target_cm"] < 1.0 and a["grasp"] == "lifted"
+    assert abs(a["low_cm"] - 100 * T.GRASP_Z) < 1.0  # the expert grasps at GRASP_Z
     env.reset(options={"init_state": 2})
     expert.reset(env, subtasks=[("in", "red_cylinder", "basket")])  # an operator who picks the distractor
     run(env, expert.act)
     assert env.approach()["reached"] == "other" and env.approach()["target_cm"] > 3.0
+    assert env.approach()["grasp"] == "far"
+
+
+@pytest.mark.parametrize("change, stage", [("never_close", "over"), ("stay_high", "closed"), (None, "lifted")])
+def test_grasp_stage_says_how_far_the_grasp_got(change, stage):
+    """The expert on "put the red cube in the basket", altered: fingers never close -> "over"; never below 11.5 cm
+    (over the object but above its top, so closing pinches nothing) -> "closed"; unaltered -> "lifted"."""
+    env = T.make_env("tabletop_object", 0, render=False)
+    env.reset(options={"init_state": 2})
+    expert = E.ScriptedExpert(1, seed=0)
+    expert.reset(env)
+
+    def policy(e):
+        a = expert.act(e).copy()
+        if change == "never_close":
+            a[6] = -1.0
+        if change == "stay_high" and e.data.qpos[2] + a[2] * T.ACTION_SCALE_M < 0.115:
+            a[2] = 0.0
+        return a
+    run(env, policy, steps=120)
+    assert env.approach()["grasp"] == stage and T.GRASP_STAGES == results.GRASP_STAGES  # the results format's copy
+    assert (env.approach()["low_cm"] > 11.0) == (change == "stay_high")
 
 
 def test_averaged_styles_fail():
