@@ -2,7 +2,7 @@
 
 Reads (every input optional: a missing file is a row or line marked "not run"; a malformed one stops the run with
 a one-line message naming the file, before anything is written):
-    results/sim/<variant>.json        exactly what `sim_eval.py --json` writes (checked by validate_results below).
+    results/sim/<variant>.json        exactly what `sim_eval.py --json` writes (checked by sim_results.validate_results).
         The paper's ablation rows (Table 2), after the two anchors, each evaluated with
         `python sim_eval.py --ckpt CKPT --workers 2 --json results/sim/<variant>.json` (10 episodes/task, seed 0):
           expert.json      sim_eval.py --policy expert (scripted, privileged state)     upper anchor
@@ -24,24 +24,7 @@ Writes:
     README.md                         the text between <!-- results:begin --> and <!-- results:end --> (the same
                                       tables, links relative to the README); without the markers it is left alone
 
-The sim_eval.py results format (`sim_eval.py --json`; RESULTS_SCHEMA, checked by validate_results before it is
-written and again here when it is read):
-    {"suites": {suite: {"success": float, "ci95": [lo, hi], "steps_per_episode": float, "episodes": int,
-                        "failures": {reason: int},
-                        "tasks": [{"task_id": int, "instruction": str, "success": float,
-                                   "steps_per_episode": float, "episodes": int,
-                                   "results": [{"episode": int, "seed": int, "init_state": int, "steps": int,
-                                                "success": bool, "reason": str, "error": str | null,
-                                                "reached": str | null, "target_cm": float | null,
-                                                "grasp": str | null, "low_cm": float | null}]}]}},
-                        "approach": null | {"target": int, "other": int, "none": int, "median_target_cm": float,
-                                            "grasp": {stage: int} (pick tasks' episodes; newer files)}}},
-     "average": float,                       # mean of the suites' success rates (the paper's "Avg.")
-     "config": {"command": str, "eval": {...flags...}, "world_size": int, "versions": {...},
-                "checkpoint": null | {"path": str, "model_config": {...}, "train_config": {...} | null}},
-     "timing": {"wall_s", "setup_s", "policy_s", "sim_s", "cpu_s", "steps", "policy_ms_per_step",
-                "sim_ms_per_step", "episodes_per_min"}}
-    # policy_s / sim_s / setup_s: wall seconds summed over processes (sim includes rendering); cpu_s: their CPU time
+The results JSON's format (what `sim_eval.py --json` writes) is sim_results.py's.
 
 Choices:
 - Cells are whole percent "success [lo, hi]", the interval the JSON's Wilson ci95. Avg is the JSON's average (the
@@ -62,14 +45,14 @@ import argparse
 import dataclasses
 import inspect
 import json
-import math
 import os
 import re
 import statistics
 from dataclasses import dataclass
 from pathlib import Path
 
-NUM, NULLSTR = (int, float), (str, type(None))  # schema types: a number, a string or null
+from sim_results import GRASP_STAGES, NUM, REACHED, check_schema, validate_results, wilson
+
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 VARIANTS = {  # file stem -> row label: the anchors, then the paper's ablation order (Table 2)
     "expert": "scripted expert (anchor)", "random": "random policy (anchor)",
@@ -136,106 +119,6 @@ class Run:
     label: str  # row label
     path: Path | None = None  # None: not run
     d: dict | None = None  # the sim_eval.py results
-
-
-# ----------------------------------------------------------------------------- the sim_eval.py results format
-def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95 % Wilson score interval for k successes in n trials."""
-    if n == 0:
-        return 0.0, 1.0
-    p, z2 = k / n, z * z
-    center = (p + z2 / (2 * n)) / (1 + z2 / n)
-    half = z * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n)) / (1 + z2 / n)
-    return (0.0 if k == 0 else max(0.0, center - half)), (1.0 if k == n else min(1.0, center + half))
-
-
-EPISODE_SCHEMA = {"episode": int, "seed": int, "init_state": int, "steps": int, "success": bool, "reason": str,
-                  "error": NULLSTR}
-REACHED = ("target", "other", "none")  # env.approach()["reached"] values, in table order
-GRASP_STAGES = ("far", "over", "closed", "pinched", "lifted")  # tabletop.GRASP_STAGES, in table order
-EPISODE_OPTIONAL = {"reached": NULLSTR, "target_cm": (int, float, type(None)),  # tabletop approach (newer files)
-                    "grasp": NULLSTR, "low_cm": (int, float, type(None))}  # and its grasp stage (newer still)
-TASK_SCHEMA = {"task_id": int, "instruction": str, "success": NUM, "steps_per_episode": NUM, "episodes": int,
-               "results": [EPISODE_SCHEMA]}
-SUITE_SCHEMA = {"success": NUM, "ci95": [NUM], "steps_per_episode": NUM, "episodes": int, "failures": {str: int},
-                "tasks": [TASK_SCHEMA]}  # optional "approach": null | {...} (newer files)
-RESULTS_SCHEMA = {"suites": {str: SUITE_SCHEMA}, "average": NUM, "timing": dict,
-                  "config": {"command": str, "eval": dict, "world_size": int, "versions": dict,
-                             "checkpoint": (dict, type(None))}}
-
-
-def check_schema(value, schema, where: str = "results"):
-    """value against a schema of types, [item schema], {str: value schema} or {key: schema} -> ValueError."""
-    if isinstance(schema, list):
-        if not isinstance(value, list):
-            raise ValueError(f"{where}: expected a list, got {type(value).__name__}")
-        for i, v in enumerate(value):
-            check_schema(v, schema[0], f"{where}[{i}]")
-    elif isinstance(schema, dict):
-        if not isinstance(value, dict):
-            raise ValueError(f"{where}: expected an object, got {type(value).__name__}")
-        if str in schema:
-            for k, v in value.items():
-                check_schema(v, schema[str], f"{where}.{k}")
-        for k, sub in ((k, sub) for k, sub in schema.items() if k is not str):
-            if k not in value:
-                raise ValueError(f"{where}: missing '{k}'")
-            check_schema(value[k], sub, f"{where}.{k}")
-    elif not isinstance(value, schema) or (isinstance(value, bool) and schema is not bool):
-        raise ValueError(f"{where}: expected {schema}, got {type(value).__name__} {value!r}")
-
-
-def validate_results(d: dict) -> None:
-    """RESULTS_SCHEMA (the module docstring's) plus the counts agreeing with the episode records."""
-    check_schema(d, RESULTS_SCHEMA)
-    for name, s in d["suites"].items():
-        eps = [ep for t in s["tasks"] for ep in t["results"]]
-        k = sum(ep["success"] for ep in eps)
-        if len(eps) != s["episodes"] or abs(s["success"] - k / max(len(eps), 1)) > 1e-9:
-            raise ValueError(f"results.suites.{name}: episodes/success disagree with the episode records")
-        if len(s["ci95"]) != 2 or not 0.0 <= s["ci95"][0] <= s["success"] <= s["ci95"][1] <= 1.0:
-            raise ValueError(f"results.suites.{name}.ci95: {s['ci95']} does not bracket success {s['success']}")
-        if sum(s["failures"].values()) != len(eps) - k:
-            raise ValueError(f"results.suites.{name}.failures: does not count every failed episode")
-        for i, ep in enumerate(eps):
-            check_schema({k: v for k, v in ep.items() if k in EPISODE_OPTIONAL},
-                         {k: t for k, t in EPISODE_OPTIONAL.items() if k in ep}, f"results.suites.{name} episode {i}")
-        a = s.get("approach")
-        if a is not None and (not isinstance(a, dict) or sum(a.get(k, -1) for k in REACHED)
-                              != len(eps)):
-            raise ValueError(f"results.suites.{name}.approach: does not count every episode")
-        g = (a or {}).get("grasp")
-        if g is not None and sum(g.get(k, 0) for k in GRASP_STAGES) != sum(ep.get("grasp") is not None for ep in eps):
-            raise ValueError(f"results.suites.{name}.approach.grasp: does not count every pick episode")
-    if d["suites"] and abs(d["average"] - sum(s["success"] for s in d["suites"].values()) / len(d["suites"])) > 1e-9:
-        raise ValueError("results.average: not the mean of the suites' success rates")
-
-
-def format_table(d: dict) -> str:
-    lines = []
-    for name, s in d["suites"].items():
-        lo, hi = s["ci95"]
-        lines.append(f"\n{name}: success {s['success']:.3f}  95% CI [{lo:.3f}, {hi:.3f}]  "
-                     f"steps/episode {s['steps_per_episode']:.1f}  ({s['episodes']} episodes)")
-        lines.append(f"  {'task':>4}  {'success':>7}  {'steps':>6}  instruction")
-        for t in s["tasks"]:
-            k = sum(ep["success"] for ep in t["results"])
-            lines.append(f"  {t['task_id']:>4}  {k:>3}/{t['episodes']:<3}  {t['steps_per_episode']:>6.1f}  "
-                         f"{t['instruction']}")
-        fails = ", ".join(f"{k} {v}" for k, v in s["failures"].items()) or "none"
-        lines.append(f"  failures by reason: {fails}")
-        if s.get("approach"):
-            a, cm = s["approach"], s["approach"]["median_target_cm"]
-            lines.append(f"  first object reached: target {a['target']}, other {a['other']}, none {a['none']}; "
-                         f"median closest approach to the target " + ("n/a" if cm is None else f"{cm:.1f} cm"))
-        if (s.get("approach") or {}).get("grasp"):
-            lines.append("  grasp of the target (pick episodes): " +
-                         ", ".join(f"{k} {s['approach']['grasp'][k]}" for k in GRASP_STAGES))
-    tm = d["timing"]
-    lines.append(f"\naverage success over {len(d['suites'])} suite(s): {d['average']:.3f}   "
-                 f"wall {tm['wall_s']:.0f} s (policy {tm['policy_s']:.0f} s, simulator {tm['sim_s']:.0f} s, "
-                 f"setup {tm['setup_s']:.0f} s, summed over processes; {tm['cpu_s']:.0f} CPU s)")
-    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------- reading

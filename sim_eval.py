@@ -73,7 +73,7 @@ import data
 import expert
 import tabletop
 from libero_env import LIBERO_STEP_LIMITS, LiberoEnv, import_libero, libero_task_names
-from results import EPISODE_OPTIONAL, EPISODE_SCHEMA, GRASP_STAGES, REACHED, format_table, validate_results, wilson
+from sim_results import EPISODE_OPTIONAL, EPISODE_SCHEMA, GRASP_STAGES, REACHED, format_table, validate_results, wilson
 
 POLICIES = ("model", "expert", "random")
 

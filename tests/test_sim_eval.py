@@ -10,8 +10,8 @@ import torch
 import data
 import libero_env
 import record
-import results
 import sim_eval
+import sim_results
 import tabletop
 
 HAVE_LIBERO = importlib.util.find_spec("libero") is not None
@@ -54,7 +54,7 @@ def test_expert_scores_high_and_results_validate(tmp_path):
         assert ep["success"] == (ep["reason"] == "none")
     assert out["config"]["eval"]["policy"] == "expert" and out["config"]["checkpoint"] is None
     assert out["timing"]["steps"] == sum(ep["steps"] for ep in episodes(out)) and out["timing"]["sim_s"] > 0
-    results.validate_results(out)
+    sim_results.validate_results(out)
     for path, value in ((("suites", "tabletop_goal", "ci95"), [0.0, 0.5]),  # no longer brackets the success
                         (("suites", "tabletop_long", "tasks", 0, "results", 1, "steps"), "12"),
                         (("average",), 0.1), (("suites", "tabletop_object", "failures"), {"other": 5})):
@@ -64,7 +64,7 @@ def test_expert_scores_high_and_results_validate(tmp_path):
             node = node[key]
         node[path[-1]] = value
         with pytest.raises(ValueError, match="^results"):
-            results.validate_results(bad)
+            sim_results.validate_results(bad)
 
 
 def test_demo_layouts_replay_the_recorded_layouts(tmp_path):
@@ -176,9 +176,9 @@ def test_videos_and_contact_sheet(tmp_path):
 
 
 def test_wilson_interval_and_clear_errors(tmp_path):
-    assert results.wilson(10, 10) == (pytest.approx(0.7225, abs=1e-4), 1.0)
-    assert results.wilson(0, 10) == (0.0, pytest.approx(0.2775, abs=1e-4))
-    lo, hi = results.wilson(5, 10)
+    assert sim_results.wilson(10, 10) == (pytest.approx(0.7225, abs=1e-4), 1.0)
+    assert sim_results.wilson(0, 10) == (0.0, pytest.approx(0.2775, abs=1e-4))
+    lo, hi = sim_results.wilson(5, 10)
     assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
     with pytest.raises(SystemExit, match="--suite 'tabletop_foo': unknown"):
         sim_eval.main(["--suite", "tabletop_foo"])

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import expert as E
-import results
+import sim_results
 import tabletop as T
 
 
@@ -134,7 +134,7 @@ def test_grasp_stage_says_how_far_the_grasp_got(change, stage):
             a[2] = 0.0
         return a
     run(env, policy, steps=120)
-    assert env.approach()["grasp"] == stage and T.GRASP_STAGES == results.GRASP_STAGES  # the results format's copy
+    assert env.approach()["grasp"] == stage and T.GRASP_STAGES == sim_results.GRASP_STAGES  # the results format's copy
     assert (env.approach()["low_cm"] > 11.0) == (change == "stay_high")
 
 
