@@ -12,6 +12,7 @@ import libero_env
 import record
 import sim_eval
 import sim_results
+import sim_video
 import tabletop
 
 HAVE_LIBERO = importlib.util.find_spec("libero") is not None
@@ -168,8 +169,8 @@ def test_videos_and_contact_sheet(tmp_path):
     for ep in episodes(out):
         with av.open(str(tmp_path / "vid" / "tabletop_goal" / f"task08_ep{ep['episode']:02d}.mp4")) as c:
             frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
-        assert len(frames) == ep["steps"] + sim_eval.EpisodeVideo.FPS  # every step + 1 s showing the outcome
-        assert frames[0].shape == (256 + sim_eval.EpisodeVideo.BAND, 512, 3)
+        assert len(frames) == ep["steps"] + sim_video.EpisodeVideo.FPS  # every step + 1 s showing the outcome
+        assert frames[0].shape == (256 + sim_video.EpisodeVideo.BAND, 512, 3)
     from PIL import Image
     sheet = Image.open(tmp_path / "vid" / "tabletop_goal_contact_sheet.png")
     assert sheet.size[0] == 2 * 256 and sheet.size[1] > 100
