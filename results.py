@@ -272,13 +272,16 @@ def grasp_md(runs: list[Run]) -> list[str]:
     for r in (r for r in runs if r.d and any((s.get("approach") or {}).get("grasp") for s in r.d["suites"].values())):
         eps = [ep for s in r.d["suites"].values() for t in s["tasks"] for ep in t["results"] if ep.get("grasp")]
         low = [ep["low_cm"] for ep in eps if ep.get("low_cm") is not None]
-        rows.append([r.label, str(len(eps)), *(f"{pct(sum(ep['grasp'] == k for ep in eps) / len(eps))} %"
-                                               for k in GRASP_STAGES),
+        share = lambda k: f"{pct(k / len(eps))} %"
+        let_go = share(sum(ep["grasp"] == "pinched" and ep["let_go"] for ep in eps)) \
+            if all("let_go" in ep for ep in eps) else "not recorded"
+        rows.append([r.label, str(len(eps)), *(share(sum(ep["grasp"] == k for ep in eps)) for k in GRASP_STAGES if k != "lifted"),
+                     let_go, share(sum(ep["grasp"] == "lifted" for ep in eps)),
                      f"{statistics.median(low):.1f}" if low else "n/a"])
     if not rows:
         return ["No results file records the grasp stages yet (re-run sim_eval.py on a checkpoint to record them).", ""]
     return table(["variant", "pick episodes", "never lowered over it", "lowered, never closed there",
-                  "closed there, not pinched", "pinched, not lifted", "lifted",
+                  "closed there, not pinched", "pinched, not lifted", "of which let go first", "lifted",
                   "median lowest eef height over it (cm)"], rows)
 
 
@@ -415,8 +418,10 @@ def render(runs, csd, latent, results_dir: Path, base: Path) -> str:
         "tasks) and lowered below pregrasp height; the closest approach is measured while lowered.", "",
         *approach_md(runs),
         "How far the grasp of the named object (the first sub-task's) got, in the pick tasks (all but push): lowered "
-        "within 3 cm of it, the gripper commanded closed there, both fingers on it, lifted 2.5 cm. The expert grasps "
-        "with the eef 5 cm above the object's base.", "", *grasp_md(runs),
+        "within 3 cm of it, the gripper commanded closed there, both fingers on its sides (fingers closed on its top "
+        "face touch it too and do not count), lifted 2.5 cm; \"let go first\": the gripper was commanded open "
+        "while it pinched the object, before ever lifting it. The expert grasps with the eef 5 cm above the "
+        "object's base.", "", *grasp_md(runs),
         "### Paper, LIBERO — a different benchmark (Tables 1 and 2)", "", *paper_md(),
         "### Claims, embedded suite against the paper", "", *claims_md(runs),
         "### CSD diagnostics (App. B) beside the paper's", "", *csd_md(csd, link),

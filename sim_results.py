@@ -43,7 +43,8 @@ EPISODE_SCHEMA = {"episode": int, "seed": int, "init_state": int, "steps": int, 
 REACHED = ("target", "other", "none")  # env.approach()["reached"] values, in table order
 GRASP_STAGES = ("far", "over", "closed", "pinched", "lifted")  # tabletop.GRASP_STAGES, in table order
 EPISODE_OPTIONAL = {"reached": NULLSTR, "target_cm": (int, float, type(None)),  # tabletop approach (newer files)
-                    "grasp": NULLSTR, "low_cm": (int, float, type(None))}  # and its grasp stage (newer still)
+                    "grasp": NULLSTR, "low_cm": (int, float, type(None)),  # and its grasp stage (newer still)
+                    "let_go": (bool, type(None))}  # and whether it let go of the pinched target (newest)
 TASK_SCHEMA = {"task_id": int, "instruction": str, "success": NUM, "steps_per_episode": NUM, "episodes": int,
                "results": [EPISODE_SCHEMA]}
 SUITE_SCHEMA = {"success": NUM, "ci95": [NUM], "steps_per_episode": NUM, "episodes": int, "failures": {str: int},
@@ -70,7 +71,8 @@ def check_schema(value, schema, where: str = "results"):
             if k not in value:
                 raise ValueError(f"{where}: missing '{k}'")
             check_schema(value[k], sub, f"{where}.{k}")
-    elif not isinstance(value, schema) or (isinstance(value, bool) and schema is not bool):
+    elif not isinstance(value, schema) or (isinstance(value, bool) and bool not in  # a bool is an int: say so
+                                           (schema if isinstance(schema, tuple) else (schema,))):
         raise ValueError(f"{where}: expected {schema}, got {type(value).__name__} {value!r}")
 
 
@@ -96,6 +98,9 @@ def validate_results(d: dict) -> None:
         g = (a or {}).get("grasp")
         if g is not None and sum(g.get(k, 0) for k in GRASP_STAGES) != sum(ep.get("grasp") is not None for ep in eps):
             raise ValueError(f"results.suites.{name}.approach.grasp: does not count every pick episode")
+        if g is not None and "pinched_let_go" in a and a["pinched_let_go"] != sum(
+                ep.get("grasp") == "pinched" and bool(ep.get("let_go")) for ep in eps):
+            raise ValueError(f"results.suites.{name}.approach.pinched_let_go: disagrees with the episode records")
     if d["suites"] and abs(d["average"] - sum(s["success"] for s in d["suites"].values()) / len(d["suites"])) > 1e-9:
         raise ValueError("results.average: not the mean of the suites' success rates")
 
@@ -119,7 +124,9 @@ def format_table(d: dict) -> str:
                          f"median closest approach to the target " + ("n/a" if cm is None else f"{cm:.1f} cm"))
         if (s.get("approach") or {}).get("grasp"):
             lines.append("  grasp of the target (pick episodes): " +
-                         ", ".join(f"{k} {s['approach']['grasp'][k]}" for k in GRASP_STAGES))
+                         ", ".join(f"{k} {s['approach']['grasp'][k]}" for k in GRASP_STAGES) +
+                         (f" (pinched: let go {s['approach']['pinched_let_go']})" if "pinched_let_go" in s["approach"]
+                          else ""))
     tm = d["timing"]
     lines.append(f"\naverage success over {len(d['suites'])} suite(s): {d['average']:.3f}   "
                  f"wall {tm['wall_s']:.0f} s (policy {tm['policy_s']:.0f} s, simulator {tm['sim_s']:.0f} s, "

@@ -6,8 +6,9 @@ stand-in that ships with the code (DESIGN.md "The embedded tabletop suite"): LIB
 image-plane center of the object to manipulate next (the CSD teacher target, SPEC.md Stage 1, x, y in [0, 1000]).
 
 Choices (the paper is silent):
-- Scene in code (one MJCF string per task, no assets). Gripper = slide joints x, y, z + yaw hinge + two slide
-  fingers, all position actuators; grasping is friction only (cone="elliptic", impratio=10, DESIGN.md probe).
+- Tasks as data (tabletop_tasks.py); scene in code (one MJCF string per task, no assets). Gripper = slide joints
+  x, y, z + yaw hinge + two slide fingers, all position actuators; grasping is friction only (cone="elliptic",
+  impratio=10, DESIGN.md probe).
 - Action [dx, dy, dz, droll, dpitch, dyaw, gripper] in [-1, 1]: the eef position target is the current eef plus
   ACTION_SCALE_M * (dx, dy, dz), yaw likewise with ACTION_SCALE_YAW; droll and dpitch are accepted and IGNORED (the
   gripper only yaws); gripper +1 closes, -1 opens (LIBERO's sign), values between command a proportional opening.
@@ -45,6 +46,8 @@ import gymnasium
 import mujoco
 import numpy as np
 
+from tabletop_tasks import COLORS, GOAL_LAYOUT, SUITES  # the 40 tasks, as data
+
 NUM_INIT_STATES = 50
 CONTROL_HZ = 20
 PHYSICS_DT = 0.002
@@ -60,109 +63,11 @@ WORKSPACE = np.array([[-0.24, 0.24], [-0.21, 0.21]])  # x, y range of object cen
 EEF_LOW = np.array([-0.3, -0.3, 0.03])
 EEF_HIGH = np.array([0.3, 0.3, 0.32])
 HOME = np.array([0.0, 0.12, 0.3])
-COLORS = {"red": (0.9, 0.08, 0.08), "green": (0.1, 0.75, 0.15), "blue": (0.1, 0.25, 0.95),
-          "yellow": (0.95, 0.85, 0.1), "magenta": (0.85, 0.1, 0.8), "cyan": (0.1, 0.85, 0.9)}
 EXPERT_STYLES = ("left_low_fast", "right_mid", "top_high_slow")
 REACH_XY, REACH_PUSH, REACH_Z = 0.03, HALF + 0.025, 2 * HALF + 0.035  # approach analysis: eef within 3 cm of the
 # object center (7 cm for push tasks: the expert pushes from behind), below pregrasp height above its base
 GRASP_STAGES = ("far", "over", "closed", "pinched", "lifted")  # how far the grasp of the first sub-task's object got
 STEP_LIMITS = {"tabletop_spatial": 250, "tabletop_object": 250, "tabletop_goal": 250, "tabletop_long": 500}
-
-
-@dataclass(frozen=True)
-class Task:
-    suite: str  # suite name
-    name: str  # short task id
-    instruction: str  # the language instruction
-    objects: tuple  # ((name, shape, colour), ...) movable objects
-    receptacles: tuple  # subset of ("plate", "basket")
-    subtasks: tuple  # ((kind, object, destination), ...), kind in on/in/stack/push/lift
-    layout: tuple  # ("random",) | ("relation", landmark, relation) | ("goal",)
-
-
-# ----------------------------------------------------------------------------- tasks
-def _spatial_tasks():
-    rows = [("plate", "left", "plate"), ("plate", "right", "plate"), ("plate", "front", "basket"),
-            ("plate", "behind", "basket"), ("basket", "left", "basket"), ("basket", "right", "plate"),
-            ("basket", "front", "plate"), ("basket", "behind", "basket"), ("plate", "between", "plate"),
-            ("basket", "between", "basket")]
-    words = {"left": "left of", "right": "right of", "front": "in front of", "behind": "behind"}
-    tasks = []
-    for i, (landmark, rel, dest) in enumerate(rows):
-        where = "between the plate and the basket" if rel == "between" else f"{words[rel]} the {landmark}"
-        place = "on the plate" if dest == "plate" else "in the basket"
-        objs = (("cube_a", "cube", "red"), ("cube_b", "cube", "red"), ("cube_c", "cube", "red"))
-        tasks.append(Task("tabletop_spatial", f"spatial_{i}", f"pick up the cube {where} and place it {place}",
-                          objs, ("plate", "basket"), (("on" if dest == "plate" else "in", "cube_a", dest),),
-                          ("relation", landmark, rel)))
-    return tasks
-
-
-def _object_tasks():
-    targets = [("red", "cube"), ("green", "cube"), ("blue", "cube"), ("yellow", "cube"), ("magenta", "cube"),
-               ("red", "cylinder"), ("green", "cylinder"), ("blue", "cylinder"), ("yellow", "cylinder"),
-               ("cyan", "cylinder")]
-    names = list(COLORS)
-    tasks = []
-    for i, (col, shape) in enumerate(targets):
-        other_shape = "cylinder" if shape == "cube" else "cube"
-        c2, c3 = names[(names.index(col) + 1) % 6], names[(names.index(col) + 3) % 6]
-        objs = ((f"{col}_{shape}", shape, col), (f"{col}_{other_shape}", other_shape, col),  # same colour
-                (f"{c2}_{shape}", shape, c2), (f"{c3}_{other_shape}", other_shape, c3))  # same shape, other
-        tasks.append(Task("tabletop_object", f"object_{i}", f"put the {col} {shape} in the basket", objs,
-                          ("basket",), (("in", objs[0][0], "basket"),), ("random",)))
-    return tasks
-
-
-GOAL_OBJECTS = (("red_cube", "cube", "red"), ("blue_cube", "cube", "blue"),
-                ("green_cylinder", "cylinder", "green"), ("yellow_cylinder", "cylinder", "yellow"))
-GOAL_LAYOUT = {"red_cube": (-0.17, -0.1), "blue_cube": (0.0, -0.08), "green_cylinder": (0.17, -0.11),
-               "yellow_cylinder": (-0.03, 0.12), "plate": (-0.2, 0.09), "basket": (0.17, 0.12)}
-
-
-def _goal_tasks():
-    rows = [("put the red cube on the plate", ("on", "red_cube", "plate")),
-            ("put the red cube in the basket", ("in", "red_cube", "basket")),
-            ("put the blue cube on the plate", ("on", "blue_cube", "plate")),
-            ("put the blue cube in the basket", ("in", "blue_cube", "basket")),
-            ("put the green cylinder on the plate", ("on", "green_cylinder", "plate")),
-            ("put the green cylinder in the basket", ("in", "green_cylinder", "basket")),
-            ("stack the red cube on the blue cube", ("stack", "red_cube", "blue_cube")),
-            ("stack the blue cube on the red cube", ("stack", "blue_cube", "red_cube")),
-            ("push the blue cube to the front of the table", ("push", "blue_cube", "front")),
-            ("pick up the green cylinder", ("lift", "green_cylinder", ""))]
-    return [Task("tabletop_goal", f"goal_{i}", instr, GOAL_OBJECTS, ("plate", "basket"), (sub,), ("goal",))
-            for i, (instr, sub) in enumerate(rows)]
-
-
-def _long_tasks():
-    rows = [(("red", "cube"), "basket", ("blue", "cylinder"), "plate"),
-            (("green", "cube"), "plate", ("yellow", "cylinder"), "basket"),
-            (("blue", "cube"), "basket", ("red", "cylinder"), "plate"),
-            (("yellow", "cube"), "plate", ("green", "cylinder"), "basket"),
-            (("magenta", "cube"), "basket", ("cyan", "cylinder"), "plate"),
-            (("red", "cylinder"), "plate", ("blue", "cube"), "basket"),
-            (("green", "cylinder"), "basket", ("yellow", "cube"), "plate"),
-            (("cyan", "cylinder"), "plate", ("red", "cube"), "basket"),
-            (("blue", "cylinder"), "basket", ("magenta", "cube"), "plate"),
-            (("yellow", "cylinder"), "plate", ("green", "cube"), "basket")]
-    names = list(COLORS)
-    tasks = []
-    for i, (a, da, b, db) in enumerate(rows):
-        used = {a[0], b[0]}
-        free = [c for c in names if c not in used]
-        objs = ((f"{a[0]}_{a[1]}", a[1], a[0]), (f"{b[0]}_{b[1]}", b[1], b[0]),
-                (f"{free[i % len(free)]}_{a[1]}", a[1], free[i % len(free)]),  # same shape as the first target
-                (f"{a[0]}_{b[1]}", b[1], a[0]))  # same colour as the first target
-        place = {"plate": "on the plate", "basket": "in the basket"}
-        instr = f"put the {a[0]} {a[1]} {place[da]} and then put the {b[0]} {b[1]} {place[db]}"
-        subs = (("on" if da == "plate" else "in", objs[0][0], da), ("on" if db == "plate" else "in", objs[1][0], db))
-        tasks.append(Task("tabletop_long", f"long_{i}", instr, objs, ("plate", "basket"), subs, ("random",)))
-    return tasks
-
-
-SUITES = {"tabletop_spatial": _spatial_tasks(), "tabletop_object": _object_tasks(),
-          "tabletop_goal": _goal_tasks(), "tabletop_long": _long_tasks()}
 
 
 # ----------------------------------------------------------------------------- layouts
@@ -369,7 +274,7 @@ class TabletopEnv(gymnasium.Env):
         self.steps, self.subtask, self.first_lifted, self.first_touched = 0, 0, None, None
         self.held_target, self._success = False, False
         self.first_reached, self.closest_target = None, np.inf
-        self.grip, self.grasp_stage, self.lowest_over = -1.0, 0, np.inf
+        self.grip, self.grasp_stage, self.lowest_over, self.let_go, self._pinched = -1.0, 0, np.inf, False, False
         return self._obs(), self._info()
 
     def step(self, action):
@@ -505,8 +410,10 @@ class TabletopEnv(gymnasium.Env):
         of the eef (horizontally; REACH_PUSH for push tasks) while the eef was below REACH_Z above its base, and the
         closest horizontal approach to the first sub-task's object while that low. Judged on current positions.
         For a pick (every kind but push) also how far the grasp of that object got (GRASP_STAGES: lowered over it
-        within REACH_XY, the gripper commanded closed (> 0) there, pinched by both fingers, lifted 2.5 cm) and the
-        lowest eef height above its base while within REACH_XY."""
+        within REACH_XY, the gripper commanded closed (> 0) there, pinched by both fingers from the sides (standing
+        at least its width less 1 cm apart: fingers closed on its top face touch it too, and hold nothing), lifted
+        2.5 cm), whether the gripper was commanded open while it pinched the object before ever lifting it ("let go"),
+        and the lowest eef height above its base while within REACH_XY."""
         (kind, first, _), eef = self.task.subtasks[0], self.data.qpos[:3]
         reach = REACH_PUSH if kind == "push" else REACH_XY
         for n in self.names:
@@ -522,19 +429,26 @@ class TabletopEnv(gymnasium.Env):
                     self.grasp_stage = max(self.grasp_stage, 2 if self.grip > 0 else 1)
             if self.first_reached is None and dist < reach:
                 self.first_reached = n
-        if len(touching.get(first, ())) == 2:  # pinched; lifted as in first_lifted
+        # the pads' inner faces stand at -+ opening: both on it and about its width apart = pinched from the sides
+        sides = self.data.qpos[4] + self.data.qpos[5] > 2 * HALF - 0.01
+        pinched = len(touching.get(first, ())) == 2 and sides
+        if pinched:  # lifted as in first_lifted
             self.grasp_stage = max(self.grasp_stage, 4 if self.data.xpos[self.body[first]][2] > HALF + 0.025 else 3)
+        if self.grasp_stage == 3 and self.grip <= 0 and (pinched or self._pinched):  # opened on it, not yet lifted
+            self.let_go = True
+        self._pinched = pinched
 
     def approach(self):
         """{"reached": "target" | "other" | "none", "target_cm": closest approach to the first sub-task's object in
         cm (null if the eef never came low), "grasp": a GRASP_STAGES name (null for push tasks), "low_cm": the
         lowest eef height above that object's base while within REACH_XY of it, in cm (null if never; the expert
-        grasps at GRASP_Z = 5 cm)}: did the arm go to the named object first (grounding), and did it grasp it?"""
+        grasps at GRASP_Z = 5 cm), "let_go": opened the gripper on it before ever lifting it (null for push)}: did the arm go to the named object first (grounding), and did it grasp it?"""
         kind, first, _ = self.task.subtasks[0]
         reached = "none" if self.first_reached is None else "target" if self.first_reached == first else "other"
         cm = lambda v: None if not np.isfinite(v) else round(100 * float(v), 2)
         return {"reached": reached, "target_cm": cm(self.closest_target),
-                "grasp": None if kind == "push" else GRASP_STAGES[self.grasp_stage], "low_cm": cm(self.lowest_over)}
+                "grasp": None if kind == "push" else GRASP_STAGES[self.grasp_stage], "low_cm": cm(self.lowest_over),
+                "let_go": None if kind == "push" else bool(self.let_go)}
 
     def failure_reason(self):
         """'none' on success; else the first thing that went wrong, judged on the current sub-task's target."""

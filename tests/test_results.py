@@ -14,7 +14,7 @@ REASONS = ("wrong_object", "nothing_grasped", "dropped", "timeout")  # timeout c
 
 
 def sim_json(successes: dict[str, int], train_config: dict | None = None, n: int = 10, approach: bool = False,
-             grasp: bool = False) -> dict:
+             grasp: bool = False, let_go: bool = False) -> dict:
     """What sim_eval.py --json writes for n episodes of task 0 per suite, built with sim_eval.summarize itself."""
     suite = next(iter(successes)) if len(successes) == 1 else "tabletop_all"
     cfg = sim_eval.EvalConfig(suite=suite, policy="model" if train_config else "random", episodes_per_task=n)
@@ -30,6 +30,8 @@ def sim_json(successes: dict[str, int], train_config: dict | None = None, n: int
             pick = ep["suite"] != "tabletop_long"
             ep["grasp"] = None if not pick else "lifted" if ep["success"] else sim_results.GRASP_STAGES[ep["episode"] % 4]
             ep["low_cm"] = None if not pick or ep["grasp"] == "far" else 5.0 + ep["episode"]
+            if let_go:  # newest: episode 7's pinch let go
+                ep["let_go"] = None if not pick else ep["grasp"] == "pinched" and ep["episode"] == 7
     ckpt = {"path": "/x/lfm.ckpt", "model_config": {}, "train_config": train_config} if train_config else None
     config = {"command": "sim_eval.py --ckpt lfm.ckpt --json results/sim/x.json", "eval": dataclasses.asdict(cfg),
               "world_size": 1, "versions": {}, "checkpoint": ckpt}
@@ -122,12 +124,21 @@ def test_grasp_table_counts_the_pick_episodes_stage_by_stage(tree):
     picks = {s: k for s, k in ALL.items() if s != "tabletop_long"}  # 30 pick episodes, 13 lifted by success
     fails = [e % 4 for k in picks.values() for e in range(k, 10)]
     want = [fails.count(i) + (13 if i == 4 else 0) for i in range(5)]
-    assert cells[1] == "30" and cells[2:7] == [f"{100 * w / 30:.0f} %" for w in want]
+    pct = [f"{100 * w / 30:.0f} %" for w in want]
+    assert cells[1] == "30" and cells[2:6] == pct[:4] and cells[6] == "not recorded" and cells[7] == pct[4]
     low = sorted(5.0 + e for k in picks.values() for e in range(10) if e < k or e % 4)
-    assert float(cells[7]) == pytest.approx(statistics.median(low), abs=0.05)
+    assert float(cells[8]) == pytest.approx(statistics.median(low), abs=0.05)
+    write(tree / "results/sim/xsvla.json", sim_json(ALL, TRAIN, approach=True, grasp=True, let_go=True))
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])
+    let_go = sum(k <= 7 for k in picks.values())  # episode 7 failed, so ended "pinched"
+    assert row(md.split("How far the grasp")[1], "XS-VLA: CSD + LFM")[6] == f"{100 * let_go / 30:.0f} %" != "0 %"
     d = sim_json(ALL, TRAIN, approach=True, grasp=True)
     d["suites"]["tabletop_goal"]["approach"]["grasp"]["far"] += 1
     with pytest.raises(ValueError, match="grasp: does not count every pick episode"):
+        sim_results.validate_results(d)
+    d = sim_json(ALL, TRAIN, approach=True, grasp=True, let_go=True)
+    d["suites"]["tabletop_goal"]["approach"]["pinched_let_go"] += 1
+    with pytest.raises(ValueError, match="pinched_let_go: disagrees"):
         sim_results.validate_results(d)
 
 

@@ -74,7 +74,9 @@ def test_demo_layouts_replay_the_recorded_layouts(tmp_path):
               "--demo_layouts", str(ds))
     s = out["suites"]["tabletop_goal"]
     assert s["success"] == 1.0 and s["approach"] == {"target": 2, "other": 0, "none": 0, "median_target_cm": 0.0,
-                                           "grasp": {"far": 0, "over": 0, "closed": 0, "pinched": 0, "lifted": 2}}
+                                           "grasp": {"far": 0, "over": 0, "closed": 0, "pinched": 0, "lifted": 2},
+                                           "pinched_let_go": 0}
+    assert [ep["let_go"] for ep in episodes(out)] == [False, False]
     assert [ep["init_state"] for ep in episodes(out)] == [-1, -1]
     recorded = data.LeRobotDataset(ds)
     env = tabletop.make_env("tabletop_goal", 3, render=False)
