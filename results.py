@@ -275,8 +275,8 @@ def grasp_md(runs: list[Run]) -> list[str]:
         share = lambda k: f"{pct(k / len(eps))} %"
         let_go = share(sum(ep["grasp"] == "pinched" and ep["let_go"] for ep in eps)) \
             if all("let_go" in ep for ep in eps) else "not recorded"
-        rows.append([r.label, str(len(eps)), *(share(sum(ep["grasp"] == k for ep in eps)) for k in GRASP_STAGES if k != "lifted"),
-                     let_go, share(sum(ep["grasp"] == "lifted" for ep in eps)),
+        stages = [share(sum(ep["grasp"] == k for ep in eps)) for k in GRASP_STAGES]  # ... pinched, lifted
+        rows.append([r.label, str(len(eps)), *stages[:-1], let_go, stages[-1],
                      f"{statistics.median(low):.1f}" if low else "n/a"])
     if not rows:
         return ["No results file records the grasp stages yet (re-run sim_eval.py on a checkpoint to record them).", ""]
