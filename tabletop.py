@@ -442,7 +442,8 @@ class TabletopEnv(gymnasium.Env):
         """{"reached": "target" | "other" | "none", "target_cm": closest approach to the first sub-task's object in
         cm (null if the eef never came low), "grasp": a GRASP_STAGES name (null for push tasks), "low_cm": the
         lowest eef height above that object's base while within REACH_XY of it, in cm (null if never; the expert
-        grasps at GRASP_Z = 5 cm), "let_go": opened the gripper on it before ever lifting it (null for push)}: did the arm go to the named object first (grounding), and did it grasp it?"""
+        grasps at GRASP_Z = 5 cm), "let_go": opened the gripper on it before ever lifting it (null for push)}: did
+        the arm go to the named object first (grounding), and did it grasp it?"""
         kind, first, _ = self.task.subtasks[0]
         reached = "none" if self.first_reached is None else "target" if self.first_reached == first else "other"
         cm = lambda v: None if not np.isfinite(v) else round(100 * float(v), 2)
