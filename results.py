@@ -262,8 +262,21 @@ def approach_md(runs: list[Run]) -> list[str]:
         rows.append([r.label, *(f"{pct(sum(x[k] for x in a) / n)} %" for k in REACHED), med])
     if not rows:
         return ["No results file records the approach analysis yet (re-run sim_eval.py on a checkpoint to record it).", ""]
-    return table(["variant", "reached the named object first", "reached another object first", "reached none",
-                  "median closest approach to the named object (cm)"], rows)
+    return [*table(["variant", "reached the named object first", "reached another object first", "reached none",
+                    "median closest approach to the named object (cm)"], rows),
+            "The same first column per suite, for the rows that ran all four (Goal keeps one layout for every episode, up to 1.5 cm of jitter per axis; the other "
+            "suites draw a new layout each time):", "", *approach_by_suite_md(runs)]
+
+
+def approach_by_suite_md(runs: list[Run]) -> list[str]:
+    """Reached the named object first, % per suite: the rows that ran all four suites and recorded the approach."""
+    rows = []
+    for r in (r for r in runs if r.d and all(s.get("approach") for s in r.d["suites"].values())):
+        cols = columns(r.d)
+        if len(cols) == len(COLUMNS):
+            a = {c: s["approach"] for c, s in cols.items()}
+            rows.append([r.label, *(f"{pct(a[c]['target'] / sum(a[c][k] for k in REACHED))} %" for c in COLUMNS)])
+    return table(["variant", *COLUMNS], rows)
 
 
 def grasp_md(runs: list[Run]) -> list[str]:

@@ -108,6 +108,8 @@ def test_approach_table_only_for_files_that_record_it(tree):
     # 18 of 40 succeed (target); of the 22 failures, odd episodes "none", even "other"
     other = sum(e % 2 == 0 for k in ALL.values() for e in range(k, 10))
     assert cells[1:4] == [f"{100 * 18 / 40:.0f} %", f"{100 * other / 40:.0f} %", f"{100 * (22 - other) / 40:.0f} %"]
+    per_suite = row(md.split("The same first column per suite")[1], "XS-VLA: CSD + LFM")
+    assert per_suite[1:] == ["30 %", "100 %", "0 %", "50 %"]  # ALL's successes out of 10, Spatial ... Long
     d = sim_json(ALL, TRAIN, approach=True)
     d["suites"]["tabletop_goal"]["approach"]["none"] += 1
     with pytest.raises(ValueError, match="approach: does not count every episode"):
