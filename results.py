@@ -87,7 +87,8 @@ CLAIMS = (  # (row a, row b, what a - b measures, column compared, the paper's p
     ("xsvla", "image_only", "spatial labels vs image-only pretraining", "Avg", ("xsvla", "image_only")),
     ("lfm_only", "vanilla", "LFM without CSD", "Avg", ("lfm_only", "vanilla")),
     ("xsvla", "csd_only", "LFM with CSD", "Avg", ("xsvla", "csd_only")),
-    # the longest named budget, --budget 3h (16,000 steps)
+    # the named budgets: --budget 1h (5,000 steps) and 3h (16,000 steps)
+    ("csd_only_1h", "vanilla_1h", "CSD without LFM, --budget 1h", "Avg", ("csd_only", "vanilla")),
     ("csd_only_3h", "vanilla_3h", "CSD without LFM, --budget 3h", "Avg", ("csd_only", "vanilla")),
     ("xsvla_3h", "csd_only_3h", "LFM with CSD, --budget 3h", "Avg", ("xsvla", "csd_only")),
     # the spatial suite alone, 100 demonstrations, 6,000 steps, nothing held out (README "What the numbers say")
