@@ -268,8 +268,9 @@ def approach_md(runs: list[Run]) -> list[str]:
         return ["No results file records the approach analysis yet (re-run sim_eval.py on a checkpoint to record it).", ""]
     return [*table(["variant", "reached the named object first", "reached another object first", "reached none",
                     "median closest approach to the named object (cm)"], rows),
-            "The same first column per suite, for the rows that ran all four (Goal keeps one layout for every episode, up to 1.5 cm of jitter per axis; the other "
-            "suites draw a new layout each time):", "", *approach_by_suite_md(runs)]
+            "The same first column per suite, for the rows that ran all four (Goal keeps one layout for every "
+            "episode, up to 1.5 cm of jitter per axis; the other suites draw a new layout each time):", "",
+            *approach_by_suite_md(runs)]
 
 
 def approach_by_suite_md(runs: list[Run]) -> list[str]:
