@@ -3,9 +3,9 @@
 Two manifests of held-out frames (natural: 500 frames, default_rng(42); balanced: 100 per class with >= 100
 frames, default_rng(43)), saved to `--eval_out` and reused when they exist there, so every model is scored on
 the same frames; greedy generation (16 new tokens, batch 8) read by the leading-label parser (csd.parse_label);
-micro / macro accuracy, per-class accuracy, prediction distribution and confusion against the majority-class
-baseline and the untrained model (the base `--vlm`; tiny: the same seeded random init; or `--compare`), with a
-paired comparison; written as results.json, results.md, confusion_*.png and samples_*.jsonl. csd.py's learning
+micro / macro accuracy, per-class and per-task accuracy, prediction distribution and confusion against the
+majority-class baseline and the untrained model (the base `--vlm`; tiny: the same seeded random init; or
+`--compare`), with a paired comparison; written as results.json, results.md, confusion_*.png and samples_*.jsonl. csd.py's learning
 curve (`--eval_every`) scores a fixed subset of the natural manifest and as many training frames the same way
 (curve_samples, sample_accuracy).
 
@@ -116,6 +116,18 @@ def sample_accuracy(vlm, processor, ds, samples: dict[str, list[dict]], cfg: CSD
     return out
 
 
+def per_task(refs: list[str], preds: list[str | None], groups: list[tuple[str | None, str]]) -> list[dict]:
+    """Rows {"suite", "task", "n", "correct"} of one manifest, one per (suite, instruction) in first-seen order;
+    suite is the episode's `suite` in meta/episodes (the embedded recordings have it; else None). results.py sums
+    them per suite: a student that memorises Goal's fixed layout scores there and nowhere else."""
+    out: dict[tuple, dict] = {}
+    for r, p, (suite, task) in zip(refs, preds, groups):
+        v = out.setdefault((suite, task), {"suite": suite, "task": task, "n": 0, "correct": 0})
+        v["n"] += 1
+        v["correct"] += r == p
+    return list(out.values())
+
+
 def paired(refs, a, b) -> dict:
     ca, cb = [r == p for r, p in zip(refs, a)], [r == p for r, p in zip(refs, b)]
     return {"only_A": sum(x and not y for x, y in zip(ca, cb)), "only_B": sum(y and not x for x, y in zip(ca, cb)),
@@ -194,6 +206,9 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
         m = {"n": len(man), "majority_label": major, "majority": score(refs, [major] * len(refs)),
              **{k: score(refs, preds[k]) for k in raw}, "paired": paired(refs, preds["model"], preds["untrained"])}
         m["unparsed"] = {k: sum(p is None for p in v) for k, v in preds.items()}
+        suite = {e["episode_index"]: e.get("suite") for e in ds.episodes}
+        groups = [(suite.get(r["episode_index"]), ds.tasks[int(ds.column("task_index")[r["index"]])]) for r in man]
+        m["per_task"] = {k: per_task(refs, preds[k], groups) for k in ("model", "untrained")}
         res["manifests"][name] = m
         with open(folder / f"samples_{name}.jsonl", "w") as f:
             for j, r in enumerate(man):

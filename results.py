@@ -336,6 +336,22 @@ def per_class(n: int, correct: int) -> list[str]:
     return [str(n), str(correct), f"{100 * correct / n:.1f} %" if n else "-"]
 
 
+def by_suite_md(per_task: dict) -> list[str]:
+    """Accuracy of the student (and the untrained model) per suite, summed from csd_eval's per-task rows; a row
+    without a suite (a dataset whose episodes do not name one) stands for its task."""
+    groups: dict[str, dict] = {}
+    for key in ("model", "untrained"):
+        for v in per_task.get(key, []):
+            g = groups.setdefault(v.get("suite") or v["task"], {}).setdefault(key, [0, 0])
+            g[0], g[1] = g[0] + v["correct"], g[1] + v["n"]
+    from tabletop_tasks import SUITES  # the embedded suites in their own order, then any other group as seen
+    order = sorted(groups, key=lambda s: list(SUITES).index(s) if s in SUITES else len(SUITES))
+    acc = lambda g: f"{g[0]}/{g[1]} ({100 * g[0] / g[1]:.1f} %)" if g and g[1] else "-"
+    return table(["suite", "frames", "CSD student", "untrained"],
+                 [[s, str(groups[s]["model"][1]), acc(groups[s]["model"]), acc(groups[s].get("untrained"))]
+                  for s in order if "model" in groups[s]])
+
+
 def manifest_md(name: str, m: dict, untrained: str) -> list[str]:
     """Scores and per-class accuracy of one manifest, ours beside the paper's ("-" where the paper has none)."""
     paper = PAPER_CSD.get(name, {})
@@ -352,7 +368,7 @@ def manifest_md(name: str, m: dict, untrained: str) -> list[str]:
     return [head, "",
             *table(["model / baseline", "correct", "micro", "macro", "paper: correct", "micro", "macro"], rows),
             *table(["reference label", "samples", "correct", "accuracy", "paper: samples", "correct", "accuracy"],
-                   classes)]
+                   classes), *(by_suite_md(m["per_task"]) if "per_task" in m else [])]
 
 
 def csd_md(csd: list[tuple[Path, dict]], link) -> list[str]:

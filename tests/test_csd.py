@@ -284,6 +284,9 @@ def test_eval_writes_manifests_and_metrics(trained, tmp_path):
     assert nat["majority"] == csd_eval.score(refs, [nat["majority_label"]] * len(refs))
     assert nat["paired"]["only_A"] + nat["paired"]["only_B"] + nat["paired"]["both"] + nat["paired"]["neither"] == 10
     assert sum(map(sum, nat["model"]["confusion"]["counts"])) == 10
+    # the held-out episode 4 is task 0's; this dataset's episodes name no suite
+    assert nat["per_task"]["model"] == [{"suite": None, "task": "pick up the red cube", "n": 10,
+                                         "correct": nat["model"]["correct"]}]
     for f in ("results.json", "results.md", "confusion_natural.png", "samples_natural.jsonl"):
         assert (out / f).exists(), f
     samples = [json.loads(l) for l in (out / "samples_natural.jsonl").read_text().splitlines()]

@@ -203,7 +203,13 @@ def test_csd_and_latent_sections_beside_the_paper(tree):
     score = lambda k, n: {"n": n, "correct": k, "micro": k / n, "macro": k / n,
                           "per_class": {"center": {"n": n, "correct": k, "acc": k / n}}}
     m = {"n": 500, "majority_label": "center", "model": score(189, 500), "majority": score(89, 500),
-         "untrained": score(0, 500)}
+         "untrained": score(0, 500), "per_task": {  # csd_eval's rows per (suite, instruction) -> the per-suite table
+             "model": [{"suite": "tabletop_goal", "task": "put the red cube in the basket", "n": 40, "correct": 30},
+                       {"suite": "tabletop_object", "task": "put the red cube in the basket", "n": 10, "correct": 1},
+                       {"suite": "tabletop_object", "task": "put the green cube in the basket", "n": 10, "correct": 2},
+                       {"suite": None, "task": "open the drawer", "n": 5, "correct": 5}],
+             "untrained": [{"suite": "tabletop_object", "task": "put the red cube in the basket", "n": 10,
+                            "correct": 0}]}}
     write(tree / "results/csd/default/results.json", {"checkpoint": "csd.ckpt", "untrained_model": "tiny",
                                                        "manifests": {"natural": m}})
     Image.new("RGB", (4, 4)).save(tree / "results/csd/default/confusion_natural.png")
@@ -212,6 +218,10 @@ def test_csd_and_latent_sections_beside_the_paper(tree):
     assert row(md, "center")[1:] == ["500", "189", "37.8 %", "195", "82", "42.1 %"]
     assert row(md, "bottom center")[1:4] == ["-", "-", "-"]  # a class only the paper has
     assert "(csd/default/confusion_natural.png)" in md and "Latent probe: not run" in md
+    assert row(md, "tabletop_object") == ["tabletop_object", "20", "3/20 (15.0 %)", "0/10 (0.0 %)"]
+    assert row(md, "tabletop_goal") == ["tabletop_goal", "40", "30/40 (75.0 %)", "-"]
+    assert row(md, "open the drawer")[1:3] == ["5", "5/5 (100.0 %)"]  # no suite recorded: the task's own row
+    assert md.index("| tabletop_object |") < md.index("| tabletop_goal |") < md.index("| open the drawer |")
     write(tree / "results/latent/latent.json", {"probe_accuracy": 0.62, "chance": 1 / 3, "n_test": 90})
     md = results.main(["--results", str(tree / "results"), "--readme", ""])
     assert "**62.0 %** against chance 33.3 %" in md and "n_test 90" in md
