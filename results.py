@@ -347,9 +347,10 @@ def by_suite_md(per_task: dict) -> list[str]:
     from tabletop_tasks import SUITES  # the embedded suites in their own order, then any other group as seen
     order = sorted(groups, key=lambda s: list(SUITES).index(s) if s in SUITES else len(SUITES))
     acc = lambda g: f"{g[0]}/{g[1]} ({100 * g[0] / g[1]:.1f} %)" if g and g[1] else "-"
-    return table(["suite", "frames", "CSD student", "untrained"],
-                 [[s, str(groups[s]["model"][1]), acc(groups[s]["model"]), acc(groups[s].get("untrained"))]
-                  for s in order if "model" in groups[s]])
+    rows = [[s, str(groups[s]["model"][1]), acc(groups[s]["model"]), acc(groups[s].get("untrained"))]
+            for s in order if "model" in groups[s]]
+    return ["By suite (the episode's `suite` in meta/episodes):", "",
+            *table(["suite", "frames", "CSD student", "untrained"], rows)]
 
 
 def manifest_md(name: str, m: dict, untrained: str) -> list[str]:
