@@ -97,6 +97,9 @@ TINY_GEOMETRIES = {
     "tiny": TINY_VLM,
     "tiny64": {**TINY_VLM, "scale_factor": 1},  # 64 tokens: the same 8x8 patches, no pixel shuffle
     "tiny64p8": {**TINY_VLM, "vision_config": {**TINY_VLM["vision_config"], "patch_size": 8}},  # 16x16 patches, shuffle 2
+    "tiny64w": {**TINY_VLM, "scale_factor": 1, "text_config": {  # tiny64 with a text model twice as wide
+        **TINY_VLM["text_config"], "hidden_size": 256, "intermediate_size": 768, "num_attention_heads": 8,
+        "num_key_value_heads": 4}},
 }
 SPECIAL_TOKENS = ["<pad>", "<|im_start|>", "<end_of_utterance>", "<image>", "<fake_token_around_image>",
                   "<global-img>"]  # ids 0..5 in every tiny tokenizer; <image> = 3 = TINY_VLM image_token_id
