@@ -206,8 +206,8 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
         m = {"n": len(man), "majority_label": major, "majority": score(refs, [major] * len(refs)),
              **{k: score(refs, preds[k]) for k in raw}, "paired": paired(refs, preds["model"], preds["untrained"])}
         m["unparsed"] = {k: sum(p is None for p in v) for k, v in preds.items()}
-        suite = {e["episode_index"]: e.get("suite") for e in ds.episodes}
-        groups = [(suite.get(r["episode_index"]), ds.tasks[int(ds.column("task_index")[r["index"]])]) for r in man]
+        suite, task_index = {e["episode_index"]: e.get("suite") for e in ds.episodes}, ds.column("task_index")
+        groups = [(suite.get(r["episode_index"]), ds.tasks[int(task_index[r["index"]])]) for r in man]
         m["per_task"] = {k: per_task(refs, preds[k], groups) for k in ("model", "untrained")}
         res["manifests"][name] = m
         with open(folder / f"samples_{name}.jsonl", "w") as f:
