@@ -5,9 +5,9 @@ frames, default_rng(43)), saved to `--eval_out` and reused when they exist there
 the same frames; greedy generation (16 new tokens, batch 8) read by the leading-label parser (csd.parse_label);
 micro / macro accuracy, per-class and per-task accuracy, prediction distribution and confusion against the
 majority-class baseline and the untrained model (the base `--vlm`; tiny: the same seeded random init; or
-`--compare`), with a paired comparison; written as results.json, results.md, confusion_*.png and samples_*.jsonl. csd.py's learning
-curve (`--eval_every`) scores a fixed subset of the natural manifest and as many training frames the same way
-(curve_samples, sample_accuracy).
+`--compare`), with a paired comparison; written as results.json, results.md, confusion_*.png and
+samples_*.jsonl. csd.py's learning curve (`--eval_every`) scores a fixed subset of the natural manifest and as
+many training frames the same way (curve_samples, sample_accuracy).
 
 The flags are csd.py's (CSDConfig); csd.py's `--eval` runs `evaluate` here:
 
@@ -195,6 +195,7 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
     models = {"model": load_student(str(ckpt), 0, cfg.seed), "untrained": load_student(base, cfg.image_size, cfg.seed, tiny_corpus(ds))}
     res = {"checkpoint": str(ckpt), "untrained_model": base, "dataset": str(ds.root), "teacher": cfg.teacher,
            "eval_prompt": cfg.eval_prompt, "manifests": {}}
+    suite, task_index = {e["episode_index"]: e.get("suite") for e in ds.episodes}, ds.column("task_index")
     for name, man in manifests.items():
         if not man:
             continue
@@ -206,7 +207,6 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
         m = {"n": len(man), "majority_label": major, "majority": score(refs, [major] * len(refs)),
              **{k: score(refs, preds[k]) for k in raw}, "paired": paired(refs, preds["model"], preds["untrained"])}
         m["unparsed"] = {k: sum(p is None for p in v) for k, v in preds.items()}
-        suite, task_index = {e["episode_index"]: e.get("suite") for e in ds.episodes}, ds.column("task_index")
         groups = [(suite.get(r["episode_index"]), ds.tasks[int(task_index[r["index"]])]) for r in man]
         m["per_task"] = {k: per_task(refs, preds[k], groups) for k in ("model", "untrained")}
         res["manifests"][name] = m
