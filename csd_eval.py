@@ -4,10 +4,12 @@ Two manifests of held-out frames (natural: 500 frames, default_rng(42); balanced
 frames, default_rng(43)), saved to `--eval_out` and reused when they exist there, so every model is scored on
 the same frames; greedy generation (16 new tokens, batch 8) read by the leading-label parser (csd.parse_label);
 micro / macro accuracy, per-class and per-task accuracy, prediction distribution and confusion against the
-majority-class baseline and the untrained model (the base `--vlm`; tiny: the same seeded random init; or
-`--compare`), with a paired comparison; written as results.json, results.md, confusion_*.png and
-samples_*.jsonl. csd.py's learning curve (`--eval_every`) scores a fixed subset of the natural manifest and as
-many training frames the same way (curve_samples, sample_accuracy).
+majority-class baseline and a model B: the untrained model (the base `--vlm`; tiny: the same seeded random init),
+or `--compare`'s checkpoint, with a paired comparison (results.json keeps B's scores under "untrained" and says
+which B it was in "compare"); written as results.json, results.md, confusion_*.png and samples_*.jsonl, and
+the checkpoint's learning curve as curve.jsonl. csd.py's learning curve (`--eval_every`) scores a fixed subset
+of the natural manifest and as many training frames the same way (curve_samples, sample_accuracy); its points
+are in the checkpoint's metrics.jsonl.
 
 The flags are csd.py's (CSDConfig); csd.py's `--eval` runs `evaluate` here:
 
@@ -157,11 +159,16 @@ def confusion_png(conf: dict, path: Path, title: str):
     img.save(path)
 
 
+def baseline_label(res: dict) -> str:
+    """Model B's row name: the untrained --vlm, or the checkpoint --compare named (results.json's "compare")."""
+    return f"{'compared' if res.get('compare') else 'untrained'} ({res.get('untrained_model', '?')})"
+
+
 def markdown_report(res: dict) -> str:
     lines = [f"# CSD diagnostics: {res['checkpoint']}", ""]
     for name, m in res["manifests"].items():
         lines += [f"## {name} manifest ({m['n']} frames)", "", "| model / baseline | correct | micro | macro |", "|---|---|---|---|"]
-        for key, label in (("untrained", f"untrained ({res['untrained_model']})"),
+        for key, label in (("untrained", baseline_label(res)),
                            ("majority", f"majority baseline ({m['majority_label']})"), ("model", "CSD checkpoint")):
             s = m[key]
             lines.append(f"| {label} | {s['correct']}/{s['n']} | {100 * s['micro']:.1f} % | {100 * s['macro']:.1f} % |")
@@ -169,7 +176,7 @@ def markdown_report(res: dict) -> str:
         for lab, v in sorted(m["model"]["per_class"].items(), key=lambda kv: -kv[1]["n"]):
             lines.append(f"| {lab} | {v['n']} | {v['correct']} | {100 * v['acc']:.1f} % |")
         lines += ["", "prediction distribution: " + ", ".join(f"{k} {v}" for k, v in m["model"]["pred_dist"].items()),
-                  "", "paired (A = checkpoint, B = untrained): " + ", ".join(f"{k} {v}" for k, v in m["paired"].items()), ""]
+                  "", f"paired (A = checkpoint, B = {baseline_label(res)}): " + ", ".join(f"{k} {v}" for k, v in m["paired"].items()), ""]
     return "\n".join(lines)
 
 
@@ -193,7 +200,7 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
     manifests = load_manifests(ds, held, cfg, folder)
     base = cfg.compare or cfg.vlm
     models = {"model": load_student(str(ckpt), 0, cfg.seed), "untrained": load_student(base, cfg.image_size, cfg.seed, tiny_corpus(ds))}
-    res = {"checkpoint": str(ckpt), "untrained_model": base, "dataset": str(ds.root), "teacher": cfg.teacher,
+    res = {"checkpoint": str(ckpt), "untrained_model": base, "compare": bool(cfg.compare), "dataset": str(ds.root), "teacher": cfg.teacher,
            "eval_prompt": cfg.eval_prompt, "manifests": {}}
     suite, task_index = {e["episode_index"]: e.get("suite") for e in ds.episodes}, ds.column("task_index")
     for name, man in manifests.items():
@@ -215,8 +222,13 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
                 f.write(json.dumps({**r, **{f"raw_{k}": raw[k][j] for k in raw}, **{f"pred_{k}": preds[k][j] for k in raw}}) + "\n")
         confusion_png(m["model"]["confusion"], folder / f"confusion_{name}.png", f"{ckpt.name}, {name} manifest")
         print(f"eval {name}: micro {100 * m['model']['micro']:.1f} % macro {100 * m['model']['macro']:.1f} % | majority "
-              f"{100 * m['majority']['micro']:.1f} % | untrained {100 * m['untrained']['micro']:.1f} %")
+              f"{100 * m['majority']['micro']:.1f} % | {baseline_label(res)} {100 * m['untrained']['micro']:.1f} %")
     (folder / "results.json").write_text(json.dumps(res, indent=2))
     (folder / "results.md").write_text(markdown_report(res))
-    print(f"eval: -> {folder}/results.json, results.md, confusion_*.png, samples_*.jsonl")
+    log = ckpt / "metrics.jsonl"  # the checkpoint's learning curve (csd.py --eval_every) travels with its scores
+    curve = [line for line in log.read_text().splitlines() if '"heldout_micro"' in line] if log.exists() else []
+    if curve:
+        (folder / "curve.jsonl").write_text("\n".join(curve) + "\n")
+    print(f"eval: -> {folder}/results.json, results.md, confusion_*.png, samples_*.jsonl"
+          + (", curve.jsonl" if curve else ""))
     return res

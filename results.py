@@ -336,7 +336,7 @@ def per_class(n: int, correct: int) -> list[str]:
     return [str(n), str(correct), f"{100 * correct / n:.1f} %" if n else "-"]
 
 
-def by_suite_md(per_task: dict) -> list[str]:
+def by_suite_md(per_task: dict, baseline: str = "untrained") -> list[str]:
     """Accuracy of the student (and the untrained model) per suite, summed from csd_eval's per-task rows; a row
     without a suite (a dataset whose episodes do not name one) stands for its task."""
     groups: dict[str, dict] = {}
@@ -350,17 +350,17 @@ def by_suite_md(per_task: dict) -> list[str]:
     rows = [[s, str(groups[s]["model"][1]), acc(groups[s]["model"]), acc(groups[s].get("untrained"))]
             for s in order if "model" in groups[s]]
     return ["By suite (the episode's `suite` in meta/episodes):", "",
-            *table(["suite", "frames", "CSD student", "untrained"], rows)]
+            *table(["suite", "frames", "CSD student", baseline], rows)]
 
 
-def manifest_md(name: str, m: dict, untrained: str) -> list[str]:
+def manifest_md(name: str, m: dict, baseline: str) -> list[str]:
     """Scores and per-class accuracy of one manifest, ours beside the paper's ("-" where the paper has none)."""
     paper = PAPER_CSD.get(name, {})
     head = f"{name} manifest: ours {m['n']} frames, {len(m['model']['per_class'])} classes"
     head += f"; paper {paper['model'][1]} frames, {len(paper['per_class'])} classes" if paper else "; not in the paper"
     rows = [[label, *counts(m[k]["correct"], m[k]["n"], 100 * m[k]["micro"], 100 * m[k]["macro"]),
              *(counts(*paper[k]) if paper else ["-"] * 3)]
-            for k, label in (("untrained", f"untrained ({untrained})"),
+            for k, label in (("untrained", baseline),
                              ("majority", f"majority ({m['majority_label']})"), ("model", "CSD student"))]
     ours, theirs = m["model"]["per_class"], paper.get("per_class", {})
     labels = [*sorted(ours, key=lambda k: -ours[k]["n"]), *(k for k in theirs if k not in ours)]
@@ -369,7 +369,7 @@ def manifest_md(name: str, m: dict, untrained: str) -> list[str]:
     return [head, "",
             *table(["model / baseline", "correct", "micro", "macro", "paper: correct", "micro", "macro"], rows),
             *table(["reference label", "samples", "correct", "accuracy", "paper: samples", "correct", "accuracy"],
-                   classes), *(by_suite_md(m["per_task"]) if "per_task" in m else [])]
+                   classes), *(by_suite_md(m["per_task"], baseline) if "per_task" in m else [])]
 
 
 def csd_md(csd: list[tuple[Path, dict]], link) -> list[str]:
@@ -379,7 +379,9 @@ def csd_md(csd: list[tuple[Path, dict]], link) -> list[str]:
     for path, res in csd:
         out += [f"#### `{res['checkpoint']}` ({link(path)}; teacher {res.get('teacher', '?')})", ""]
         for name, m in res["manifests"].items():
-            out += manifest_md(name, m, res.get("untrained_model", "?"))
+            # model B: the untrained --vlm, or the checkpoint `csd.py --eval --compare` named (csd_eval.baseline_label)
+            out += manifest_md(name, m, f"{'compared' if res.get('compare') else 'untrained'} "
+                                        f"({res.get('untrained_model', '?')})")
             png = path.parent / f"confusion_{name}.png"
             out += [f"![confusion matrix, {name} manifest]({link(png)})", ""] if png.is_file() else []
     return out

@@ -289,10 +289,18 @@ def test_eval_writes_manifests_and_metrics(trained, tmp_path):
                                          "correct": nat["model"]["correct"]}]
     for f in ("results.json", "results.md", "confusion_natural.png", "samples_natural.jsonl"):
         assert (out / f).exists(), f
+    assert not (out / "curve.jsonl").exists()  # trained with the curve off: no curve to copy
     samples = [json.loads(l) for l in (out / "samples_natural.jsonl").read_text().splitlines()]
     assert len(samples) == 10 and "raw_model" in samples[0] and "raw_untrained" in samples[0]
+    assert res["compare"] is False and "| untrained (tiny) |" in (out / "results.md").read_text()
     res2 = csd.main(flags)  # the saved manifests are reused: identical frames, identical scores
     assert res2["manifests"]["natural"]["model"] == nat["model"]
+    # --compare: model B is that checkpoint, named as compared; the checkpoint against itself agrees frame by frame
+    res3 = csd.main(flags + ["--compare", str(trained)])
+    n3 = res3["manifests"]["natural"]
+    assert res3["compare"] is True and n3["untrained"] == n3["model"] == nat["model"]
+    assert n3["paired"]["only_A"] == n3["paired"]["only_B"] == 0 and n3["paired"]["both"] == nat["model"]["correct"]
+    assert f"| compared ({trained}) |" in (out / "results.md").read_text()
 
 
 # ----------------------------------------------------------------------------- learning curve
@@ -332,6 +340,10 @@ def test_learning_curve_records_and_training_undisturbed(tiny_ds, trained, tmp_p
         assert 0 <= r["heldout_micro"] <= 1 and 0 <= r["train_micro"] <= 1 and r["eval_s"] >= 0
     assert len(_losses(on)) == 4 and _losses(on) == _losses(trained)  # eval neither reorders data nor touches the RNG
     assert json.loads((on / "csd_config.json").read_text())["eval_every"] == 3
+    ev = tmp_path / "eval"  # --eval copies the checkpoint's curve beside its scores
+    csd.main(["--eval", str(on), "--eval_out", str(ev), "--natural_size", "4", "--balanced_per_class", "2",
+              "--eval_max_new_tokens", "3"])
+    assert [json.loads(l) for l in (ev / "curve.jsonl").read_text().splitlines()] == curve
 
 
 def test_curve_point_scores_fixed_frames_and_restores_training_state(tiny_ds, trained, tmp_path):

@@ -222,6 +222,11 @@ def test_csd_and_latent_sections_beside_the_paper(tree):
     assert row(md, "tabletop_goal") == ["tabletop_goal", "40", "30/40 (75.0 %)", "-"]
     assert row(md, "open the drawer")[1:3] == ["5", "5/5 (100.0 %)"]  # no suite recorded: the task's own row
     assert md.index("| tabletop_object |") < md.index("| tabletop_goal |") < md.index("| open the drawer |")
+    assert row(md, "untrained (tiny)")[1] == "0/500" and "| suite | frames | CSD student | untrained (tiny) |" in md
+    write(tree / "results/csd/default/results.json", {"checkpoint": "csd.ckpt", "untrained_model": "b.ckpt",
+                                                       "compare": True, "manifests": {"natural": m}})
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])  # --compare's model B is not "untrained"
+    assert row(md, "compared (b.ckpt)")[1] == "0/500" and "untrained (" not in md
     write(tree / "results/latent/latent.json", {"probe_accuracy": 0.62, "chance": 1 / 3, "n_test": 90})
     md = results.main(["--results", str(tree / "results"), "--readme", ""])
     assert "**62.0 %** against chance 33.3 %" in md and "n_test 90" in md
