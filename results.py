@@ -359,7 +359,7 @@ def manifest_md(name: str, m: dict, baseline: str) -> list[str]:
     head = f"{name} manifest: ours {m['n']} frames, {len(m['model']['per_class'])} classes"
     head += f"; paper {paper['model'][1]} frames, {len(paper['per_class'])} classes" if paper else "; not in the paper"
     rows = [[label, *counts(m[k]["correct"], m[k]["n"], 100 * m[k]["micro"], 100 * m[k]["macro"]),
-             *(counts(*paper[k]) if paper else ["-"] * 3)]
+             *(counts(*paper[k]) if paper and not label.startswith("compared") else ["-"] * 3)]
             for k, label in (("untrained", baseline),
                              ("majority", f"majority ({m['majority_label']})"), ("model", "CSD student"))]
     ours, theirs = m["model"]["per_class"], paper.get("per_class", {})
@@ -377,7 +377,8 @@ def csd_md(csd: list[tuple[Path, dict]], link) -> list[str]:
         return ["CSD diagnostics: not run (`python csd.py --eval csd.ckpt --eval_out results/csd/default`)", ""]
     out = ["Paper: App. B, Qwen3-VL-4B labels on LIBERO episodes 80-99, SmolVLM2-256M after 10,000 CSD steps.", ""]
     for path, res in csd:
-        out += [f"#### `{res['checkpoint']}` ({link(path)}; teacher {res.get('teacher', '?')})", ""]
+        out += [f"#### `{res['checkpoint']}` ({link(path)}; {res.get('dataset', '?')}; teacher {res.get('teacher', '?')})",
+                ""]
         for name, m in res["manifests"].items():
             # model B: the untrained --vlm, or the checkpoint `csd.py --eval --compare` named (csd_eval.baseline_label)
             out += manifest_md(name, m, f"{'compared' if res.get('compare') else 'untrained'} "

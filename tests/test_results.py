@@ -226,7 +226,8 @@ def test_csd_and_latent_sections_beside_the_paper(tree):
     write(tree / "results/csd/default/results.json", {"checkpoint": "csd.ckpt", "untrained_model": "b.ckpt",
                                                        "compare": True, "manifests": {"natural": m}})
     md = results.main(["--results", str(tree / "results"), "--readme", ""])  # --compare's model B is not "untrained"
-    assert row(md, "compared (b.ckpt)")[1] == "0/500" and "untrained (" not in md
+    assert row(md, "compared (b.ckpt)")[1:] == ["0/500", "0.0 %", "0.0 %", "-", "-", "-"]  # the paper has no such B
+    assert "untrained (" not in md
     write(tree / "results/latent/latent.json", {"probe_accuracy": 0.62, "chance": 1 / 3, "n_test": 90})
     md = results.main(["--results", str(tree / "results"), "--readme", ""])
     assert "**62.0 %** against chance 33.3 %" in md and "n_test 90" in md
