@@ -3,13 +3,13 @@
 Two manifests of held-out frames (natural: 500 frames, default_rng(42); balanced: 100 per class with >= 100
 frames, default_rng(43)), saved to `--eval_out` and reused when they exist there, so every model is scored on
 the same frames; greedy generation (16 new tokens, batch 8) read by the leading-label parser (csd.parse_label);
-micro / macro accuracy, per-class and per-task accuracy, prediction distribution and confusion against the
-majority-class baseline and a model B: the untrained model (the base `--vlm`; tiny: the same seeded random init),
-or `--compare`'s checkpoint, with a paired comparison (results.json keeps B's scores under "untrained" and says
-which B it was in "compare"); written as results.json, results.md, confusion_*.png and samples_*.jsonl, and
-the checkpoint's learning curve as curve.jsonl. csd.py's learning curve (`--eval_every`) scores a fixed subset
-of the natural manifest and as many training frames the same way (curve_samples, sample_accuracy); its points
-are in the checkpoint's metrics.jsonl.
+micro / macro accuracy, per-class and per-task accuracy, accuracy by the target's distance to the grid lines,
+prediction distribution and confusion against the majority-class baseline and a model B: the untrained model
+(the base `--vlm`; tiny: the same seeded random init), or `--compare`'s checkpoint, with a paired comparison
+(results.json keeps B's scores under "untrained" and says which B it was in "compare"); written as
+results.json, results.md, confusion_*.png and samples_*.jsonl, and the checkpoint's learning curve as
+curve.jsonl. csd.py's learning curve (`--eval_every`) scores a fixed subset of the natural manifest and as many
+training frames the same way (curve_samples, sample_accuracy); its points are in the checkpoint's metrics.jsonl.
 
 The flags are csd.py's (CSDConfig); csd.py's `--eval` runs `evaluate` here:
 
@@ -130,6 +130,25 @@ def per_task(refs: list[str], preds: list[str | None], groups: list[tuple[str | 
     return list(out.values())
 
 
+GRID_LINES = (1001 / 3, 2002 / 3)  # where teacher.quantize's cells meet on each axis (floor(3v / 1001) changes)
+LINE_BINS = (0, 25, 50, 100, 200, 1001)  # distance bins, in the teacher's 0-1000 units
+
+
+def line_distance(x: float, y: float) -> float:
+    """Distance of the teacher's point to the nearest line between two 3x3 cells, on either axis."""
+    return min(abs(v - g) for v in (x, y) for g in GRID_LINES)
+
+
+def by_line_distance(refs: list[str], preds: list[str | None], dists: list[float]) -> list[dict]:
+    """Rows {"from", "to", "n", "correct"}: accuracy by line_distance. A student that finds the named object but
+    places it loosely errs near the lines; one that looks at the wrong object errs as often far from them."""
+    rows = []
+    for lo, hi in zip(LINE_BINS, LINE_BINS[1:]):
+        hit = [r == p for r, p, d in zip(refs, preds, dists) if lo <= d < hi]
+        rows.append({"from": lo, "to": hi, "n": len(hit), "correct": sum(hit)})
+    return rows
+
+
 def paired(refs, a, b) -> dict:
     ca, cb = [r == p for r, p in zip(refs, a)], [r == p for r, p in zip(refs, b)]
     return {"only_A": sum(x and not y for x, y in zip(ca, cb)), "only_B": sum(y and not x for x, y in zip(ca, cb)),
@@ -175,6 +194,8 @@ def markdown_report(res: dict) -> str:
         lines += ["", "| reference label | samples | correct | accuracy |", "|---|---|---|---|"]
         for lab, v in sorted(m["model"]["per_class"].items(), key=lambda kv: -kv[1]["n"]):
             lines.append(f"| {lab} | {v['n']} | {v['correct']} | {100 * v['acc']:.1f} % |")
+        lines += ["", "accuracy by the target's distance to the nearest grid line (0-1000 units): " + ", ".join(
+            f"{b['from']}-{b['to']} {b['correct']}/{b['n']}" for b in m.get("by_line_distance", []))]
         lines += ["", "prediction distribution: " + ", ".join(f"{k} {v}" for k, v in m["model"]["pred_dist"].items()),
                   "", f"paired (A = checkpoint, B = {baseline_label(res)}): " + ", ".join(f"{k} {v}" for k, v in m["paired"].items()), ""]
     return "\n".join(lines)
@@ -193,7 +214,7 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
     cfg = dataclasses.replace(cfg, **{k: saved[k] for k in FROM_CHECKPOINT if k in saved and k not in (given or {})})
     device = resolve_device(cfg.device)
     ds = data.LeRobotDataset(cfg.dataset, required_features=[cfg.image_key])
-    _, _, held = prepare_labels(cfg, ds, device)
+    store, _, held = prepare_labels(cfg, ds, device)
     if not held:
         raise SystemExit(f"--eval: no accepted labels in the held-out episodes of {cfg.dataset}")
     folder = Path(cfg.eval_out)
@@ -216,6 +237,8 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
         m["unparsed"] = {k: sum(p is None for p in v) for k, v in preds.items()}
         groups = [(suite.get(r["episode_index"]), ds.tasks[int(task_index[r["index"]])]) for r in man]
         m["per_task"] = {k: per_task(refs, preds[k], groups) for k in ("model", "untrained")}
+        dists = [line_distance(v["x"], v["y"]) for v in (store.get(r["episode_index"], r["frame_index"]) for r in man)]
+        m["by_line_distance"] = by_line_distance(refs, preds["model"], dists)
         res["manifests"][name] = m
         with open(folder / f"samples_{name}.jsonl", "w") as f:
             for j, r in enumerate(man):

@@ -353,6 +353,14 @@ def by_suite_md(per_task: dict, baseline: str = "untrained") -> list[str]:
             *table(["suite", "frames", "CSD student", baseline], rows)]
 
 
+def line_distance_md(rows: list[dict]) -> list[str]:
+    """The student's accuracy by its target's distance to the nearest grid line (csd_eval.by_line_distance)."""
+    body = [[f"{b['from']}-{b['to']}", str(b["n"]), f"{b['correct']}/{b['n']} ({100 * b['correct'] / b['n']:.1f} %)"
+             if b["n"] else "-"] for b in rows]
+    return ["By the target's distance to the nearest grid line (teacher units, 0-1000): a loose placement errs near "
+            "the lines, the wrong object anywhere.", "", *table(["distance", "frames", "CSD student"], body)]
+
+
 def manifest_md(name: str, m: dict, baseline: str) -> list[str]:
     """Scores and per-class accuracy of one manifest, ours beside the paper's ("-" where the paper has none)."""
     paper = PAPER_CSD.get(name, {})
@@ -369,7 +377,8 @@ def manifest_md(name: str, m: dict, baseline: str) -> list[str]:
     return [head, "",
             *table(["model / baseline", "correct", "micro", "macro", "paper: correct", "micro", "macro"], rows),
             *table(["reference label", "samples", "correct", "accuracy", "paper: samples", "correct", "accuracy"],
-                   classes), *(by_suite_md(m["per_task"], baseline) if "per_task" in m else [])]
+                   classes), *(by_suite_md(m["per_task"], baseline) if "per_task" in m else []),
+            *(line_distance_md(m["by_line_distance"]) if "by_line_distance" in m else [])]
 
 
 def csd_md(csd: list[tuple[Path, dict]], link) -> list[str]:

@@ -290,6 +290,8 @@ def test_eval_writes_manifests_and_metrics(trained, tmp_path):
     for f in ("results.json", "results.md", "confusion_natural.png", "samples_natural.jsonl"):
         assert (out / f).exists(), f
     assert not (out / "curve.jsonl").exists()  # trained with the curve off: no curve to copy
+    lines = nat["by_line_distance"]
+    assert sum(b["n"] for b in lines) == 10 and sum(b["correct"] for b in lines) == nat["model"]["correct"]
     samples = [json.loads(l) for l in (out / "samples_natural.jsonl").read_text().splitlines()]
     assert len(samples) == 10 and "raw_model" in samples[0] and "raw_untrained" in samples[0]
     assert res["compare"] is False and "| untrained (tiny) |" in (out / "results.md").read_text()
@@ -381,3 +383,13 @@ def test_label_store_round_trip(tmp_path):
     assert back.get(3, 10) == {"episode_index": 3, "frame_index": 10, "x": 100.0, "y": 900.0,
                                "confidence": pytest.approx(0.9), "label": "bottom left", "teacher": "oracle"}
     assert back.get(0, 5)["label"] is None and back.get(9, 9) is None
+
+
+def test_line_distance_measures_to_the_quantisation_boundaries():
+    assert csd_eval.line_distance(500, 500) == pytest.approx(500 - 1001 / 3)  # the center of the middle cell
+    assert csd_eval.line_distance(333, 900) == pytest.approx(1001 / 3 - 333)  # 333 | 334 is where cells change
+    assert teacher.quantize(1001 / 3 - 1e-6, 500)[-4:] == "left" and teacher.quantize(1001 / 3, 500) == "center"
+    assert csd_eval.line_distance(0, 1000) == pytest.approx(1000 - 2002 / 3)  # the nearest line, either axis
+    rows = csd_eval.by_line_distance(["center", "center", "top left"], ["center", None, "top left"], [10, 30, 700])
+    assert [(b["from"], b["to"], b["n"], b["correct"]) for b in rows] == [
+        (0, 25, 1, 1), (25, 50, 1, 0), (50, 100, 0, 0), (100, 200, 0, 0), (200, 1001, 1, 1)]
