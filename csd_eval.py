@@ -221,8 +221,8 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
     manifests = load_manifests(ds, held, cfg, folder)
     base = cfg.compare or cfg.vlm
     models = {"model": load_student(str(ckpt), 0, cfg.seed), "untrained": load_student(base, cfg.image_size, cfg.seed, tiny_corpus(ds))}
-    res = {"checkpoint": str(ckpt), "untrained_model": base, "compare": bool(cfg.compare), "dataset": str(ds.root), "teacher": cfg.teacher,
-           "eval_prompt": cfg.eval_prompt, "manifests": {}}
+    res = {"checkpoint": str(ckpt), "untrained_model": base, "compare": bool(cfg.compare), "dataset": str(ds.root),
+           "teacher": cfg.teacher, "eval_prompt": cfg.eval_prompt, "manifests": {}}
     suite, task_index = {e["episode_index"]: e.get("suite") for e in ds.episodes}, ds.column("task_index")
     for name, man in manifests.items():
         if not man:

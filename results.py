@@ -386,8 +386,8 @@ def csd_md(csd: list[tuple[Path, dict]], link) -> list[str]:
         return ["CSD diagnostics: not run (`python csd.py --eval csd.ckpt --eval_out results/csd/default`)", ""]
     out = ["Paper: App. B, Qwen3-VL-4B labels on LIBERO episodes 80-99, SmolVLM2-256M after 10,000 CSD steps.", ""]
     for path, res in csd:
-        out += [f"#### `{res['checkpoint']}` ({link(path)}; {res.get('dataset', '?')}; teacher {res.get('teacher', '?')})",
-                ""]
+        where = f"{link(path)}; {res.get('dataset', '?')}; teacher {res.get('teacher', '?')}"
+        out += [f"#### `{res['checkpoint']}` ({where})", ""]
         for name, m in res["manifests"].items():
             # model B: the untrained --vlm, or the checkpoint `csd.py --eval --compare` named (csd_eval.baseline_label)
             out += manifest_md(name, m, f"{'compared' if res.get('compare') else 'untrained'} "
