@@ -237,7 +237,8 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
         m["unparsed"] = {k: sum(p is None for p in v) for k, v in preds.items()}
         groups = [(suite.get(r["episode_index"]), ds.tasks[int(task_index[r["index"]])]) for r in man]
         m["per_task"] = {k: per_task(refs, preds[k], groups) for k in ("model", "untrained")}
-        dists = [line_distance(v["x"], v["y"]) for v in (store.get(r["episode_index"], r["frame_index"]) for r in man)]
+        points = [store.get(r["episode_index"], r["frame_index"]) for r in man]  # None: not in this label store
+        dists = [line_distance(v["x"], v["y"]) if v else -1.0 for v in points]  # -1 falls in no bin
         m["by_line_distance"] = by_line_distance(refs, preds["model"], dists)
         res["manifests"][name] = m
         with open(folder / f"samples_{name}.jsonl", "w") as f:
