@@ -336,8 +336,8 @@ def per_class(n: int, correct: int) -> list[str]:
     return [str(n), str(correct), f"{100 * correct / n:.1f} %" if n else "-"]
 
 
-def by_suite_md(per_task: dict, baseline: str = "untrained") -> list[str]:
-    """Accuracy of the student (and the untrained model) per suite, summed from csd_eval's per-task rows; a row
+def by_suite_md(per_task: dict, baseline: str) -> list[str]:
+    """Accuracy of the student (and model B, named by baseline) per suite, summed from csd_eval's per-task rows; a row
     without a suite (a dataset whose episodes do not name one) stands for its task."""
     groups: dict[str, dict] = {}
     for key in ("model", "untrained"):
