@@ -3,10 +3,12 @@
 chunk_latency_s: one chunk at batch 1 -- prefix encoded once plus all `num_steps` Euler steps of the expert -- in
 fp32, under bf16 autocast, and with the weights cast to bf16 once ("bf16_weights", the deployment form; the
 action head stays fp32 in both bf16 modes). train_step_s: forward + backward + AdamW step at
-`--batch 8`, both precisions. matmul_tflops and load_avg_1min say how busy the machine was while timing. Random weights (`pretrained=False`), so `--preset paper` needs no download.
+`--batch 8`, both precisions. `--csd tiny64w` adds csd_train_step_s: stage 1's student step (csd.py's batch of 16
+images, its two prompts and a label), both precisions. matmul_tflops and load_avg_1min say how busy the machine was while timing. Random weights (`pretrained=False`), so `--preset paper` needs no download.
 The last line printed is one JSON object.
 
 Run: python bench.py --preset tiny      python bench.py --preset paper --repeats 3
+     python bench.py --preset tiny --csd tiny64w
 """
 import argparse
 import json
@@ -30,6 +32,8 @@ class BenchConfig:
     batch: int = 8            # train-step batch size
     repeats: int = 5          # timed repeats after one warm-up; the median is reported
     train: bool = True        # also time the train step
+    csd: str = ""             # also time a CSD student step for this tiny geometry (csd.py's batch; e.g. tiny64w)
+    csd_batch: int = 16       # that step's batch (the tiny CSD presets' 16)
     seed: int = 0             # weights, inputs
 
 
@@ -83,6 +87,39 @@ def matmul_tflops(device) -> dict:
     return out
 
 
+def csd_step_s(name: str, batch: int, repeats: int, device) -> tuple[dict, int]:
+    """Stage 1's train step, as csd.py runs it, per precision: a student of the named tiny geometry (its tokenizer
+    taught the prompts, as csd.py's is), a batch of random camera images, half with the training prompt and half
+    with App. B's (the tiny presets' eval_prompt_frac 0.5), and a label; L_CSD, backward, AdamW. -> ({prec: s}, T)."""
+    import numpy as np
+
+    import csd
+    if name not in M.TINY_GEOMETRIES:
+        raise SystemExit(f"--csd {name!r}: expected one of {', '.join(M.TINY_GEOMETRIES)} (a paper-size student "
+                         "needs its hub processor)")
+    instruction = "put the red cube left of the plate in the basket"
+    vlm, proc = csd.load_student(name, 0, 0, [csd.TRAIN_PROMPT, csd.EVAL_PROMPT, instruction])
+    vlm.to(device).train()
+    size = vlm.config.vision_config.image_size
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(batch)]
+    prompts = [csd.student_prompt(instruction, ("train", "paper")[i % 2]) for i in range(batch)]  # the tiny presets' half and half
+    b = {k: v.to(device) for k, v in csd.make_train_batch(proc, images, prompts, ["bottom left"] * batch).items()}
+    labels = b.pop("labels")
+    opt = torch.optim.AdamW([p for p in vlm.parameters() if p.requires_grad], lr=1e-5)
+    out = {}
+    for precision in ("fp32", "bf16"):
+        def step():
+            with autocast(precision, device):
+                logits = vlm(**b).logits
+            csd.csd_loss(logits, labels).backward()
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+        out[precision] = round(timed(step, repeats, device), 4)
+        print(f"csd step {name} {precision} (batch {batch}, {labels.shape[1]} tokens): {out[precision]:.4f} s")
+    return out, labels.shape[1]
+
+
 def autocast(precision: str, device):
     return torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
 
@@ -132,6 +169,10 @@ def main():
     with torch.inference_mode():
         latency["bf16_weights"] = round(timed(lambda: chunk_bf16(policy, one, noise, device), bc.repeats, device), 4)
     print(f"chunk latency bf16 weights: {latency['bf16_weights']:.4f} s")
+    extra = {}
+    if bc.csd:
+        step_s, seq = csd_step_s(bc.csd, bc.csd_batch, bc.repeats, device)
+        extra = {"csd_train_step_s": step_s, "csd_student": bc.csd, "csd_batch": bc.csd_batch, "csd_seq_len": seq}
     calibration = matmul_tflops(device)
     print(f"matmul TFLOP/s: {calibration}")
     peak = (torch.cuda.max_memory_allocated(device) / 2 ** 20 if device.type == "cuda"
@@ -141,7 +182,7 @@ def main():
                       "chunk_latency_s": latency, "train_step_s": train, "batch": bc.batch,
                       "peak_memory_mb": round(peak, 1), "device": name, "threads": torch.get_num_threads(),
                       "num_steps": policy.cfg.num_steps, "chunk_size": policy.cfg.chunk_size,
-                      "matmul_tflops": calibration, "load_avg_1min": round(os.getloadavg()[0], 2)}))
+                      **extra, "matmul_tflops": calibration, "load_avg_1min": round(os.getloadavg()[0], 2)}))
 
 
 if __name__ == "__main__":

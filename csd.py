@@ -28,6 +28,8 @@ pretraining does not carry a label from one prompt to another (measured: 81 % on
 training prompt, 48 % with the eval prompt). `tiny_1h` is the same with 12,000 steps. Both score the learning
 curve every 500 steps (`paper`: every 2,000, with each checkpoint) on 128 + 128 frames, not 200 + 200: measured
 on 2 shared CPU cores (csd.ckpt, one thread), 200 + 200 took 8 s, 3.5-4 % of a 500-step interval; 128 + 128 ~4 s.
+Training runs under bf16 autocast on CUDA and for `paper` on CPU, in fp32 for the tiny presets on CPU (`--dtype`;
+the rule is model.use_bf16, shared with lfm.py); evaluation and the curve run in fp32.
 
 Choices where the paper is silent (the teacher's are in teacher.py): the teacher labels only the frames CSD
 uses (training frames at the stride, every held-out frame); the training prompt is "The robot needs to <instruction>. " + the paper's
@@ -125,6 +127,7 @@ class CSDConfig:
     smoke: float = 0.0  # > 0: stop training after this many seconds (and save)
     seed: int = 0  # sampling, augmentation and init seed
     device: str = "auto"  # auto | cpu | cuda
+    dtype: str = "auto"  # auto | fp32 | bf16 (training autocast); auto = bf16 on cuda and for paper on CPU (model.use_bf16)
     eval: str = ""  # evaluate this checkpoint instead of training
     eval_after: bool = True  # run the natural-manifest diagnostics after training
     eval_out: str = "runs/csd_eval"  # diagnostics folder (manifests are saved here and reused)
@@ -142,6 +145,8 @@ class CSDConfig:
             raise ValueError(f"--preset {self.preset}: expected auto or one of {', '.join(PRESETS)}")
         if self.schedule not in ("constant", "cosine"):
             raise ValueError(f"--schedule {self.schedule}: expected constant or cosine")
+        if self.dtype not in ("auto", "fp32", "bf16"):
+            raise ValueError(f"--dtype {self.dtype}: expected auto, fp32 or bf16")
         if self.eval_prompt not in ("paper", "train"):
             raise ValueError(f"--eval_prompt {self.eval_prompt}: expected paper or train")
         for k in ("steps", "batch_size", "frame_stride", "save_every", "log_every", "eval_batch", "eval_every_frames"):
@@ -518,12 +523,14 @@ def train(cfg: CSDConfig) -> Path:
         vlm, device_ids=[device.index] if device.type == "cuda" else None)
     labels = [lab for _, lab in items]
     weights = torch.as_tensor(sampling_weights(labels), dtype=torch.float64)
+    from model import use_bf16
+    bf16 = use_bf16(cfg.dtype, device, cfg.preset == "paper")
     if rank == 0:
         print(f"csd: {len(items)} training frames {dict(Counter(labels))}, {len(held)} held-out; "
-              f"{world} process(es) on {device}")
+              f"{world} process(es) on {device}, {'bf16 autocast' if bf16 else 'fp32'}")
     log_path = open_log(out, resume, start) if rank == 0 else None
     curve = curve_frames(cfg, ds, items, held) if rank == 0 else {}
-    amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else torch.autocast("cpu", enabled=False)
+    amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16)
     t0, c0, step, done = time.time(), time.process_time(), start, start
     bar = tqdm(range(start, cfg.steps), desc="csd", unit="step", disable=rank > 0, initial=start, total=cfg.steps)
     postfix = {}

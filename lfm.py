@@ -30,7 +30,8 @@ Choices where the paper is silent (named, with their source):
   the posterior-z one by +149 % at 1e-4 and +56 % at 1e-3 after 800 steps (the decoder leans
   on z), by <= 0.4 % at 3e-3 (KL 0.09-0.26 nats) and at 1e-2 (KL 0.01: collapsed).
 - bf16 autocast: on CUDA, and on CPU for the paper geometry (AMX); the tiny preset measured
-  about 2x slower in bf16 than fp32 on this CPU, so it trains in fp32 there (--dtype to force).
+  about 2x slower in bf16 than fp32 on this CPU, so it trains in fp32 there (--dtype to force;
+  the rule is model.use_bf16, which csd.py shares).
 - the tiny preset keeps the paper's ratio of KL warmup to training length (10k / 160k = 1/16)
   and says so at start.
 - held-out diagnostics use the last `holdout_frac` of the episodes (data.split_episodes); the
@@ -433,15 +434,6 @@ def resolve_device(cfg: TrainConfig, local_rank: int) -> torch.device:
     return torch.device("cpu")
 
 
-def use_bf16(cfg: TrainConfig, device) -> bool:
-    """auto: bf16 on CUDA (if supported) and for the paper geometry on CPU (AMX); tiny on CPU measured faster in fp32."""
-    if cfg.dtype != "auto":
-        return cfg.dtype == "bf16"
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    return cfg.preset == "paper"
-
-
 class Trainer:
     """One visible training loop; rank 0 logs and writes, every rank trains its shard."""
 
@@ -616,7 +608,7 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device) -> T
     optimizer = make_optimizer(policy, cfg)
     if state is not None:
         optimizer.load_state_dict(state["optimizer"])
-    bf16 = use_bf16(cfg, device)
+    bf16 = model.use_bf16(cfg.dtype, device, cfg.preset == "paper")
     say(f"dataset {ds.root}: {ds.num_episodes} episodes, {len(ds)} frames; train {len(train_eps)} episodes "
         f"({len(train_ds)} frames), held out {len(held_eps)} episodes ({len(held_ds) if held_eps else 0} frames)")
     say(f"policy: {param_counts(policy)}; use_latent={mcfg.use_latent}; chunk {mcfg.chunk_size}; "

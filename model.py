@@ -100,6 +100,9 @@ TINY_GEOMETRIES = {
     "tiny64w": {**TINY_VLM, "scale_factor": 1, "text_config": {  # tiny64 with a text model twice as wide
         **TINY_VLM["text_config"], "hidden_size": 256, "intermediate_size": 768, "num_attention_heads": 8,
         "num_key_value_heads": 4}},
+    "tiny64p8w": {**TINY_VLM, "vision_config": {**TINY_VLM["vision_config"], "patch_size": 8}, "text_config": {
+        **TINY_VLM["text_config"], "hidden_size": 256, "intermediate_size": 768, "num_attention_heads": 8,
+        "num_key_value_heads": 4}},  # tiny64p8's 8 px patches with tiny64w's wide text model
 }
 SPECIAL_TOKENS = ["<pad>", "<|im_start|>", "<end_of_utterance>", "<image>", "<fake_token_around_image>",
                   "<global-img>"]  # ids 0..5 in every tiny tokenizer; <image> = 3 = TINY_VLM image_token_id
@@ -187,6 +190,18 @@ def flag_bool(s: str) -> bool:
     if s.lower() in ("0", "false", "no", "n"):
         return False
     raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
+
+
+def use_bf16(dtype: str, device: torch.device, paper_scale: bool) -> bool:
+    """--dtype auto | fp32 | bf16 (autocast) for lfm.py and csd.py. auto: bf16 on CUDA where supported, and on CPU
+    for the paper geometry (AMX: bf16 matmuls about 3.5x fp32 there, bench.py); fp32 for the tiny models on CPU,
+    where bf16 measured about 2x slower for lfm.py's policy and about 10 % faster for the tiny64w CSD student
+    (README, "Measured figures"): too little to change how the recorded figures were computed."""
+    if dtype != "auto":
+        return dtype == "bf16"
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return paper_scale
 
 
 def tiny_corpus(extra_corpus=()) -> list[str]:

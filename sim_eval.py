@@ -11,7 +11,9 @@ Protocol (choices where the paper is silent, with their source):
   the random actions and the expert's style (seed % 3) and jitter.
 - The policy is put in eval mode once. Each call to sample_actions yields a chunk (z = 0, Euler over tau); the
   first n_action_steps actions are unnormalised with the checkpoint's stats, clipped to [-1, 1] and executed from
-  an action queue that is cleared at every episode start (SmolVLA's select_action queue). Without --video_dir
+  an action queue that is cleared at every episode start (SmolVLA's select_action queue). `--binary_gripper`
+  executes the gripper command's sign instead, as OpenVLA's LIBERO evaluation does (off by default: SmolVLA's
+  LeRobot evaluation executes the value; a tabletop command in between opens the fingers proportionally). Without --video_dir
   the tabletop cameras are rendered only when a new chunk is predicted (same pixels, n_action_steps x less render).
 - Per-suite step limits: tabletop.STEP_LIMITS; LIBERO 220 / 280 / 300 / 520 (spatial / object / goal / 10, the
   limits of LIBERO's and LeRobot's evaluation). Steps counted are policy steps (LIBERO's settling steps excluded).
@@ -93,6 +95,7 @@ class EvalConfig:
     threads: int = 0  # torch threads per process (0: 1 when workers > 1 or under torchrun, else torch's default)
     n_action_steps: int = 0  # actions executed per predicted chunk (0: the checkpoint's)
     num_steps: int = 0  # Euler steps per chunk (0: the checkpoint's)
+    binary_gripper: bool = False  # execute the gripper command's sign (+1 close, -1 open; OpenVLA's LIBERO eval)
     max_steps: int = 0  # cap on the per-episode steps below the suite limit (0: suite limit; for smoke runs)
     render_size: int = 0  # simulator camera resolution (0: suite default, tabletop 128, LIBERO 256)
     settle_steps: int = 10  # LIBERO no-op steps before the policy acts (LIBERO's evaluation convention)
@@ -197,8 +200,9 @@ def load_checkpoint(path: str, device: str):
 
 class ModelPolicy:
     """XS-VLA closed-loop wrapper: obs -> batch -> sample_actions -> unnormalise -> clip -> action queue."""
-    def __init__(self, policy, n_action_steps: int = 0, num_steps: int = 0, device: str = "cpu"):
-        self.policy, self.cfg, self.device = policy, policy.cfg, device
+    def __init__(self, policy, n_action_steps: int = 0, num_steps: int = 0, device: str = "cpu",
+                 binary_gripper: bool = False):
+        self.policy, self.cfg, self.device, self.binary_gripper = policy, policy.cfg, device, binary_gripper
         self.n_action_steps = n_action_steps or self.cfg.n_action_steps
         if not 1 <= self.n_action_steps <= self.cfg.chunk_size:
             raise SystemExit(f"--n_action_steps {self.n_action_steps}: must be in [1, chunk_size={self.cfg.chunk_size}]")
@@ -230,6 +234,8 @@ class ModelPolicy:
             chunk = self.policy.sample_actions(self.batch(obs), noise=noise.to(self.device),
                                                num_steps=self.num_steps)  # (1, chunk, action_dim)
             chunk = self.norm.unnormalize(data.ACTION_KEY, chunk[0].float().cpu()).clamp(-1.0, 1.0)
+            if self.binary_gripper:  # a command between -1 and 1 half-opens the fingers; its sign decides instead
+                chunk[:, -1] = torch.where(chunk[:, -1] > 0, 1.0, -1.0)
             self.queue.extend(chunk[: self.n_action_steps].numpy())
         return self.queue.popleft()
 
@@ -240,7 +246,8 @@ def build_policy(cfg: EvalConfig):
     device = ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else cfg.device
     if device == "cuda" and "LOCAL_RANK" in os.environ:  # torchrun: one GPU per rank
         device = f"cuda:{int(os.environ['LOCAL_RANK']) % torch.cuda.device_count()}"
-    return ModelPolicy(load_checkpoint(cfg.ckpt, device), cfg.n_action_steps, cfg.num_steps, device)
+    return ModelPolicy(load_checkpoint(cfg.ckpt, device), cfg.n_action_steps, cfg.num_steps, device,
+                       cfg.binary_gripper)
 
 
 # ----------------------------------------------------------------------------- episodes

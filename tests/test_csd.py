@@ -268,6 +268,22 @@ def test_two_steps_then_resume_matches_four_straight(tiny_ds, trained, tmp_path)
         csd.main(_flags(tiny_ds, tmp_path / "none.ckpt", 2, "--resume", "true"))
 
 
+def test_dtype_picks_the_autocast_and_bf16_trains_on_cpu(tiny_ds, trained, tmp_path, capsys):
+    import model
+    cpu = torch.device("cpu")
+    assert not model.use_bf16("auto", cpu, paper_scale=False) and model.use_bf16("auto", cpu, paper_scale=True)
+    assert model.use_bf16("bf16", cpu, False) and not model.use_bf16("fp32", cpu, True)
+    capsys.readouterr()
+    csd.main(_flags(tiny_ds, tmp_path / "bf16.ckpt", 4, "--dtype", "bf16"))
+    assert "bf16 autocast" in capsys.readouterr().out
+    fp32, bf16 = _losses(trained), _losses(tmp_path / "bf16.ckpt")
+    assert len(bf16) == 4 and all(np.isfinite(bf16))
+    assert bf16 != fp32  # the autocast was on: bf16 rounding changes the losses ...
+    np.testing.assert_allclose(bf16, fp32, rtol=0.05)  # ... of the same batches, a little
+    with pytest.raises(SystemExit, match="--dtype fp16"):
+        csd.parse_config(["--dtype", "fp16"])
+
+
 def test_eval_writes_manifests_and_metrics(trained, tmp_path):
     out = tmp_path / "eval"
     flags = ["--eval", str(trained), "--eval_out", str(out), "--natural_size", "10", "--balanced_per_class", "4",

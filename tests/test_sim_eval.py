@@ -139,6 +139,18 @@ def test_model_wrapper_batch_queue_and_clipping(tiny_ckpt, monkeypatch):
     wrapper.reset(env, seed=11)
     wrapper.act(obs, env)
     assert len(calls) == 4 and torch.equal(calls[3][1], calls[0][1])  # queue cleared, noise reproducible
+    binary = sim_eval.ModelPolicy(policy, n_action_steps=5, binary_gripper=True)
+    binary.reset(env, seed=11)
+    got = binary.act(obs, env)
+    np.testing.assert_allclose(got[:-1], acts[0][:-1], atol=1e-6)  # the arm's commands untouched
+    assert acts[0][-1] == pytest.approx(1.0) and got[-1] == 1.0  # clipped +1.5 -> +1 either way
+    monkeypatch.setattr(policy, "sample_actions", 
+                        lambda batch, noise=None, num_steps=None: torch.full((1, policy.cfg.chunk_size, 7), -0.1))
+    binary.reset(env, seed=11)
+    continuous = sim_eval.ModelPolicy(policy, n_action_steps=5)
+    continuous.reset(env, seed=11)
+    g_bin, g_cont = binary.act(obs, env)[-1], continuous.act(obs, env)[-1]
+    assert -1 < g_cont < 0 and g_bin == -1.0  # a half-open command: executed as is, or as "open"
 
 
 def test_simulator_fault_is_recorded_and_the_rest_complete(tmp_path):
