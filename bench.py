@@ -2,10 +2,11 @@
 
 chunk_latency_s: one chunk at batch 1 -- prefix encoded once plus all `num_steps` Euler steps of the expert -- in
 fp32, under bf16 autocast, and with the weights cast to bf16 once ("bf16_weights", the deployment form; the
-action head stays fp32 in both bf16 modes). train_step_s: forward + backward + AdamW step at
-`--batch 8`, both precisions. `--csd tiny64w` adds csd_train_step_s: stage 1's student step (csd.py's batch of 16
-images, its two prompts and a label), both precisions. matmul_tflops and load_avg_1min say how busy the machine was while timing. Random weights (`pretrained=False`), so `--preset paper` needs no download.
-The last line printed is one JSON object.
+action head stays fp32 in both bf16 modes). train_step_s: forward + backward + AdamW step at `--batch 8`, both
+precisions. `--csd tiny64w` adds csd_train_step_s: stage 1's student step (csd.py's batch of 16 images, its two
+prompts and a label), both precisions. matmul_tflops and load_avg_1min say how busy the machine was while timing.
+Random weights (`pretrained=False`), so `--preset paper` needs no download. The last line printed is one JSON
+object.
 
 Run: python bench.py --preset tiny      python bench.py --preset paper --repeats 3
      python bench.py --preset tiny --csd tiny64w
@@ -103,7 +104,7 @@ def csd_step_s(name: str, batch: int, repeats: int, device) -> tuple[dict, int]:
     size = vlm.config.vision_config.image_size
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(batch)]
-    prompts = [csd.student_prompt(instruction, ("train", "paper")[i % 2]) for i in range(batch)]  # the tiny presets' half and half
+    prompts = [csd.student_prompt(instruction, ("train", "paper")[i % 2]) for i in range(batch)]  # half and half
     b = {k: v.to(device) for k, v in csd.make_train_batch(proc, images, prompts, ["bottom left"] * batch).items()}
     labels = b.pop("labels")
     opt = torch.optim.AdamW([p for p in vlm.parameters() if p.requires_grad], lr=1e-5)

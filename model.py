@@ -93,16 +93,15 @@ TINY_VLM = dict(  # trains on a 2-core CPU; 16 image tokens per 128 px camera (8
     scale_factor=2, image_token_id=3, tie_word_embeddings=False)
 # Named tiny geometries (`--vlm NAME`; checkpoints carry their own, so loading needs no name). Measured with CSD on
 # the 1,200-episode recording (README, "More image tokens move CSD further"): 64 tokens beat 16 (54-57 % vs 48 %).
+WIDE_TEXT = {**TINY_VLM["text_config"], "hidden_size": 256, "intermediate_size": 768, "num_attention_heads": 8,
+             "num_key_value_heads": 4}
 TINY_GEOMETRIES = {
     "tiny": TINY_VLM,
     "tiny64": {**TINY_VLM, "scale_factor": 1},  # 64 tokens: the same 8x8 patches, no pixel shuffle
     "tiny64p8": {**TINY_VLM, "vision_config": {**TINY_VLM["vision_config"], "patch_size": 8}},  # 16x16 patches, shuffle 2
-    "tiny64w": {**TINY_VLM, "scale_factor": 1, "text_config": {  # tiny64 with a text model twice as wide
-        **TINY_VLM["text_config"], "hidden_size": 256, "intermediate_size": 768, "num_attention_heads": 8,
-        "num_key_value_heads": 4}},
-    "tiny64p8w": {**TINY_VLM, "vision_config": {**TINY_VLM["vision_config"], "patch_size": 8}, "text_config": {
-        **TINY_VLM["text_config"], "hidden_size": 256, "intermediate_size": 768, "num_attention_heads": 8,
-        "num_key_value_heads": 4}},  # tiny64p8's 8 px patches with tiny64w's wide text model
+    "tiny64w": {**TINY_VLM, "scale_factor": 1, "text_config": WIDE_TEXT},  # tiny64 with the text model twice as wide
+    "tiny64p8w": {**TINY_VLM, "vision_config": {**TINY_VLM["vision_config"], "patch_size": 8},
+                  "text_config": WIDE_TEXT},  # tiny64p8's 8 px patches with tiny64w's wide text model
 }
 SPECIAL_TOKENS = ["<pad>", "<|im_start|>", "<end_of_utterance>", "<image>", "<fake_token_around_image>",
                   "<global-img>"]  # ids 0..5 in every tiny tokenizer; <image> = 3 = TINY_VLM image_token_id
@@ -195,8 +194,8 @@ def flag_bool(s: str) -> bool:
 def use_bf16(dtype: str, device: torch.device, paper_scale: bool) -> bool:
     """--dtype auto | fp32 | bf16 (autocast) for lfm.py and csd.py. auto: bf16 on CUDA where supported, and on CPU
     for the paper geometry (AMX: bf16 matmuls about 3.5x fp32 there, bench.py); fp32 for the tiny models on CPU,
-    where bf16 measured about 2x slower for lfm.py's policy and about 10 % faster for the tiny64w CSD student
-    (README, "Measured figures"): too little to change how the recorded figures were computed."""
+    where bf16 measured about 2x slower for lfm.py's policy and 17 % faster for the tiny64w CSD student at the same
+    accuracy (README, "Measured figures"), kept fp32 there so the recorded CSD figures stay comparable."""
     if dtype != "auto":
         return dtype == "bf16"
     if device.type == "cuda":

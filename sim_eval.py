@@ -13,8 +13,9 @@ Protocol (choices where the paper is silent, with their source):
   first n_action_steps actions are unnormalised with the checkpoint's stats, clipped to [-1, 1] and executed from
   an action queue that is cleared at every episode start (SmolVLA's select_action queue). `--binary_gripper`
   executes the gripper command's sign instead, as OpenVLA's LIBERO evaluation does (off by default: SmolVLA's
-  LeRobot evaluation executes the value; a tabletop command in between opens the fingers proportionally). Without --video_dir
-  the tabletop cameras are rendered only when a new chunk is predicted (same pixels, n_action_steps x less render).
+  LeRobot evaluation executes the value; a tabletop command in between opens the fingers proportionally).
+  Without --video_dir the tabletop cameras are rendered only when a new chunk is predicted (same pixels,
+  n_action_steps x less render).
 - Per-suite step limits: tabletop.STEP_LIMITS; LIBERO 220 / 280 / 300 / 520 (spatial / object / goal / 10, the
   limits of LIBERO's and LeRobot's evaluation). Steps counted are policy steps (LIBERO's settling steps excluded).
 - LIBERO (libero_env.py): env.reset(), set_init_state(init_states[i]), 10 no-op steps (action [0,0,0,0,0,0,-1],
