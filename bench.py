@@ -106,19 +106,16 @@ def csd_step_s(name: str, batch: int, repeats: int, device) -> tuple[dict, int]:
     images = [rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for _ in range(batch)]
     prompts = [csd.student_prompt(instruction, ("train", "paper")[i % 2]) for i in range(batch)]  # half and half
     b = {k: v.to(device) for k, v in csd.make_train_batch(proc, images, prompts, ["bottom left"] * batch).items()}
-    labels = b.pop("labels")
     opt = torch.optim.AdamW([p for p in vlm.parameters() if p.requires_grad], lr=1e-5)
     out = {}
     for precision in ("fp32", "bf16"):
         def step():
-            with autocast(precision, device):
-                logits = vlm(**b).logits
-            csd.csd_loss(logits, labels).backward()
+            csd.backward_step(vlm, dict(b), 0.1, autocast(precision, device))
             opt.step()
             opt.zero_grad(set_to_none=True)
         out[precision] = round(timed(step, repeats, device), 4)
-        print(f"csd step {name} {precision} (batch {batch}, {labels.shape[1]} tokens): {out[precision]:.4f} s")
-    return out, labels.shape[1]
+        print(f"csd step {name} {precision} (batch {batch}, {b['labels'].shape[1]} tokens): {out[precision]:.4f} s")
+    return out, b["labels"].shape[1]
 
 
 def autocast(precision: str, device):

@@ -38,7 +38,9 @@ end token (which is why the paper's student copies prompt text after its label);
 the words left/right in its instruction ("the cube left of the plate" would otherwise name another cube);
 `--image_only` asks "What does this image show?" and trains on the fixed answer "robot manipulation" (App.
 ablation: same images, no instruction, no position); for `--vlm tiny` the tokenizer also learns the prompts and
-the dataset's instructions (model.load_vlm's extra_corpus; the checkpoint carries it). The eval's own choices
+the dataset's instructions (model.load_vlm's extra_corpus; the checkpoint carries it); each batch runs as two
+forward passes, its rows grouped by length (`length_groups`: the same loss and gradient, without padding the
+training prompt's rows to App. B's longer prompt). The eval's own choices
 (the untrained model, the manifests' seeds and reuse) are in csd_eval.py's docstring.
 
     python csd.py                                   # oracle labels -> tiny student -> csd.ckpt/ (+ eval)
@@ -51,6 +53,7 @@ the dataset's instructions (model.load_vlm's extra_corpus; the checkpoint carrie
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -324,6 +327,41 @@ def csd_loss(logits: torch.Tensor, labels: torch.Tensor, label_smoothing: float 
     return per_sample.mean()
 
 
+def length_groups(batch: dict) -> list[dict]:
+    """The batch's rows in at most two groups of similar length, each trimmed to its own longest row.
+
+    A batch mixes the training prompt and App. B's (about 54 and 109 tokens with the tiny tokenizer), so one
+    tensor padded to the longest row spends about 15 % of the text model on padding. Padding is on the right,
+    after every real token, so trimming it changes no logit that the loss reads."""
+    n = batch["attention_mask"].sum(1)  # (B,) real tokens per row
+    cut = (n.min() + n.max()) / 2
+    groups = []
+    for rows in (n <= cut, n > cut):
+        if rows.any():
+            T = int(n[rows].max())
+            groups.append({k: v[rows][:, :T] if k in ("input_ids", "attention_mask", "labels") else v[rows]
+                           for k, v in batch.items()})
+    return groups
+
+
+def backward_step(net, batch: dict, label_smoothing: float, amp, sync_last_only: bool = False) -> torch.Tensor:
+    """Forward and backward each length group; return L_CSD over the whole batch (detached).
+
+    Each group's mean is weighted by its share of the rows, so loss and gradient are the full batch's mean.
+    sync_last_only: under DistributedDataParallel, reduce the gradients once, after the last group."""
+    groups, total, loss = length_groups(batch), len(batch["labels"]), 0.0
+    for k, g in enumerate(groups):
+        labels = g.pop("labels")
+        quiet = net.no_sync() if sync_last_only and k < len(groups) - 1 else contextlib.nullcontext()
+        with quiet:
+            with amp:
+                logits = net(**g).logits  # (b, T_group, V)
+            part = csd_loss(logits, labels, label_smoothing) * (len(labels) / total)
+            part.backward()
+        loss = loss + part.detach()
+    return loss
+
+
 # ----------------------------------------------------------------------------- training
 def lr_at(step: int, cfg: CSDConfig) -> float:
     """Linear warmup to cfg.lr, then constant or cosine to 10 % of it at cfg.steps."""
@@ -540,13 +578,9 @@ def train(cfg: CSDConfig) -> Path:
             for grp in opt.param_groups:
                 grp["lr"] = lr_at(step, cfg)
             batch = {k: v.to(device) for k, v in train_batch(ds, items, weights, processor, cfg, step, rank).items()}
-            labels_t = batch.pop("labels")
             torch.manual_seed(cfg.seed + step)  # dropout, if the student has any
-            with amp:
-                logits = net(**batch).logits  # (B, T, V)
-            loss = csd_loss(logits, labels_t, cfg.label_smoothing)
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            loss = backward_step(net, batch, cfg.label_smoothing, amp, sync_last_only=world > 1)
             gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
             opt.step()
             done = step + 1

@@ -3,7 +3,8 @@
 Two manifests of held-out frames (natural: 500 frames, default_rng(42); balanced: 100 per class with >= 100
 frames, default_rng(43)), saved to `--eval_out` and reused when they exist there, so every model is scored on
 the same frames; greedy generation (16 new tokens, batch 8) read by the leading-label parser (csd.parse_label);
-micro / macro accuracy, per-class and per-task accuracy, accuracy by the target's distance to the grid lines,
+micro / macro accuracy, per-class and per-task accuracy, accuracy by the target's distance to the grid lines
+and, for two-step instructions, by step (step_switch: where the target jumps to the second object),
 prediction distribution and confusion against the majority-class baseline and a model B: the untrained model
 (the base `--vlm`; tiny: the same seeded random init), or `--compare`'s checkpoint, with a paired comparison
 (results.json keeps B's scores under "untrained" and says which B it was in "compare"); written as
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from collections import Counter
 from pathlib import Path
 
@@ -30,6 +32,7 @@ from tqdm import tqdm
 import data
 from csd import (LABELS, CSDConfig, encode, load_student, parse_label, prepare_labels, resolve_device,
                  student_prompt, tiny_corpus)
+from teacher import quantize
 
 def make_manifests(ds, held: list[tuple[int, str]], cfg: CSDConfig) -> dict[str, list[dict]]:
     """natural: natural_size unique frames, uniform, seed 42; balanced: balanced_per_class of each class with
@@ -149,6 +152,37 @@ def by_line_distance(refs: list[str], preds: list[str | None], dists: list[float
     return rows
 
 
+STEP_JUMP = 60  # teacher units between consecutive labelled frames: the target changed object, it did not move
+
+
+def step_switch(track: list[tuple[int, float, float]]) -> tuple[int, str, str] | None:
+    """For a two-step instruction ("... and then ..."), its episode's labelled track [(frame, x, y)] in frame
+    order -> (the first frame of step 2, step 1's label just before it, step 2's label at it), or None without
+    a jump. A carried object moves a few units a frame; the target jumps when the first object is placed and the
+    earliest unfinished step names the second, so the first jump of more than STEP_JUMP units between two
+    consecutive frames is the switch (across frames the teacher did not label, the carried object moves too)."""
+    for (f0, x0, y0), (f1, x1, y1) in zip(track, track[1:]):
+        if f1 == f0 + 1 and math.hypot(x1 - x0, y1 - y0) > STEP_JUMP:
+            return f1, quantize(x0, y0), quantize(x1, y1)
+    return None
+
+
+def by_step(refs: list[str], preds: list[str | None], frames: list[int], switches: list[tuple | None]) -> list[dict]:
+    """Rows {"step", "n", "correct", "other_step"} over the frames of two-step episodes (switch known): accuracy
+    before and after the switch, and how many errors name the other step's object where it stood at the switch
+    (before: the second object, not yet touched; after: the first, just placed). The rest look elsewhere."""
+    rows = {s: {"step": s, "n": 0, "correct": 0, "other_step": 0} for s in (1, 2)}
+    for r, p, f, sw in zip(refs, preds, frames, switches):
+        if sw is None:
+            continue
+        step = 1 if f < sw[0] else 2
+        row = rows[step]
+        row["n"] += 1
+        row["correct"] += r == p
+        row["other_step"] += r != p and p == (sw[2] if step == 1 else sw[1])
+    return list(rows.values())
+
+
 def paired(refs, a, b) -> dict:
     ca, cb = [r == p for r, p in zip(refs, a)], [r == p for r, p in zip(refs, b)]
     return {"only_A": sum(x and not y for x, y in zip(ca, cb)), "only_B": sum(y and not x for x, y in zip(ca, cb)),
@@ -196,6 +230,8 @@ def markdown_report(res: dict) -> str:
             lines.append(f"| {lab} | {v['n']} | {v['correct']} | {100 * v['acc']:.1f} % |")
         lines += ["", "accuracy by the target's distance to the nearest grid line (0-1000 units): " + ", ".join(
             f"{b['from']}-{b['to']} {b['correct']}/{b['n']}" for b in m.get("by_line_distance", []))]
+        lines += ["", "two-step instructions, by step (errors naming the other step's object): " + ", ".join(
+            f"step {b['step']} {b['correct']}/{b['n']} ({b['other_step']})" for b in m["by_step"])] if "by_step" in m else []
         lines += ["", "prediction distribution: " + ", ".join(f"{k} {v}" for k, v in m["model"]["pred_dist"].items()),
                   "", f"paired (A = checkpoint, B = {baseline_label(res)}): " + ", ".join(f"{k} {v}" for k, v in m["paired"].items()), ""]
     return "\n".join(lines)
@@ -224,6 +260,13 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
     res = {"checkpoint": str(ckpt), "untrained_model": base, "compare": bool(cfg.compare), "dataset": str(ds.root),
            "teacher": cfg.teacher, "eval_prompt": cfg.eval_prompt, "manifests": {}}
     suite, task_index = {e["episode_index"]: e.get("suite") for e in ds.episodes}, ds.column("task_index")
+    switch = {}  # two-step episodes of the manifests: where the target moves to the second object (embedded data:
+    if data.TARGET_CENTER_KEY in ds.features:  # the simulator's target of every frame; a teacher skips some)
+        centers, episode = ds.column(data.TARGET_CENTER_KEY), ds.column("episode_index")
+        for e in {r["episode_index"] for man in manifests.values() for r in man}:
+            ep = next(x for x in ds.episodes if x["episode_index"] == e)
+            if " and then " in " ".join(ep.get("tasks", [])):
+                switch[e] = step_switch([(f, *centers[i]) for f, i in enumerate(np.flatnonzero(episode == e))])
     for name, man in manifests.items():
         if not man:
             continue
@@ -240,6 +283,9 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
         points = [store.get(r["episode_index"], r["frame_index"]) for r in man]  # None: not in this label store
         dists = [line_distance(v["x"], v["y"]) if v else -1.0 for v in points]  # -1 falls in no bin
         m["by_line_distance"] = by_line_distance(refs, preds["model"], dists)
+        switches = [switch.get(r["episode_index"]) for r in man]
+        if any(switches):
+            m["by_step"] = by_step(refs, preds["model"], [r["frame_index"] for r in man], switches)
         res["manifests"][name] = m
         with open(folder / f"samples_{name}.jsonl", "w") as f:
             for j, r in enumerate(man):

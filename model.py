@@ -102,6 +102,8 @@ TINY_GEOMETRIES = {
     "tiny64w": {**TINY_VLM, "scale_factor": 1, "text_config": WIDE_TEXT},  # tiny64 with the text model twice as wide
     "tiny64p8w": {**TINY_VLM, "vision_config": {**TINY_VLM["vision_config"], "patch_size": 8},
                   "text_config": WIDE_TEXT},  # tiny64p8's 8 px patches with tiny64w's wide text model
+    "tiny64ww": {**TINY_VLM, "scale_factor": 1, "text_config": WIDE_TEXT,  # tiny64w with the vision tower as wide
+                 "vision_config": {**TINY_VLM["vision_config"], "hidden_size": 256, "intermediate_size": 1024}},
 }
 SPECIAL_TOKENS = ["<pad>", "<|im_start|>", "<end_of_utterance>", "<image>", "<fake_token_around_image>",
                   "<global-img>"]  # ids 0..5 in every tiny tokenizer; <image> = 3 = TINY_VLM image_token_id

@@ -361,6 +361,16 @@ def line_distance_md(rows: list[dict]) -> list[str]:
             "the lines, the wrong object anywhere.", "", *table(["distance", "frames", "CSD student"], body)]
 
 
+def by_step_md(rows: list[dict]) -> list[str]:
+    """The student on two-step instructions, before and after the target moves to the second object (csd_eval.by_step)."""
+    body = [[f"{b['step']} ({('first', 'second')[b['step'] - 1]} object)", str(b["n"]),
+             f"{b['correct']}/{b['n']} ({100 * b['correct'] / b['n']:.1f} %)" if b["n"] else "-",
+             f"{b['other_step']} of {b['n'] - b['correct']}"] for b in rows]
+    return ["Two-step instructions (\"... and then ...\"), by step: the target is the first object until it is placed, "
+            "then the second.", "", *table(["step", "frames", "CSD student", "errors naming the other step's object"],
+                                            body)]
+
+
 def manifest_md(name: str, m: dict, baseline: str) -> list[str]:
     """Scores and per-class accuracy of one manifest, ours beside the paper's ("-" where the paper has none)."""
     paper = PAPER_CSD.get(name, {})
@@ -378,7 +388,8 @@ def manifest_md(name: str, m: dict, baseline: str) -> list[str]:
             *table(["model / baseline", "correct", "micro", "macro", "paper: correct", "micro", "macro"], rows),
             *table(["reference label", "samples", "correct", "accuracy", "paper: samples", "correct", "accuracy"],
                    classes), *(by_suite_md(m["per_task"], baseline) if "per_task" in m else []),
-            *(line_distance_md(m["by_line_distance"]) if "by_line_distance" in m else [])]
+            *(line_distance_md(m["by_line_distance"]) if "by_line_distance" in m else []),
+            *(by_step_md(m["by_step"]) if "by_step" in m else [])]
 
 
 def csd_md(csd: list[tuple[Path, dict]], link) -> list[str]:

@@ -1,5 +1,6 @@
 """csd.py and teacher.py: quantisation, flip table, sampling weights, label-token loss, parsers, the Qwen3-VL teacher path on a
 tiny random model, a 2-step run that resumes, the learning curve (eval does not disturb training); csd_eval.py: `csd.py --eval` on a tiny dataset."""
+import contextlib
 import json
 from collections import Counter
 
@@ -14,6 +15,9 @@ import teacher
 
 
 # ----------------------------------------------------------------------------- fixtures
+TWO_STEP = "pick up the red cube and then push the red cube"  # the last (held-out) episode's: csd_eval's steps
+
+
 def _write_dataset(root, episodes=5, frames=12, size=64, seed=0):
     """A LeRobot dataset of coloured squares whose centers are the oracle targets (a few not visible)."""
     rng = np.random.default_rng(seed)
@@ -29,7 +33,7 @@ def _write_dataset(root, episodes=5, frames=12, size=64, seed=0):
         w.add_episode({data.LIBERO_IMAGE_KEYS[0]: imgs, data.LIBERO_IMAGE_KEYS[1]: imgs,
                        data.STATE_KEY: np.zeros((frames, 8)), data.ACTION_KEY: np.zeros((frames, 7)),
                        data.TARGET_CENTER_KEY: xy, data.TARGET_VISIBLE_KEY: vis},
-                      task=["pick up the red cube", "push the red cube"][e % 2])
+                      task=TWO_STEP if e == episodes - 1 else ["pick up the red cube", "push the red cube"][e % 2])
     return w.close()
 
 
@@ -138,6 +142,34 @@ def test_loss_covers_only_label_tokens(student):
     torch.testing.assert_close(loss, torch.stack(manual).mean())
 
 
+def test_length_groups_trim_padding_and_keep_the_batch_loss_and_gradient(student):
+    vlm, proc = student
+    rng = np.random.default_rng(0)
+    imgs = [rng.integers(0, 256, (64, 64, 3), dtype=np.uint8) for _ in range(4)]
+    prompts = [csd.student_prompt("pick up the red cube", m) for m in ("train", "paper", "paper", "paper")]
+    batch = csd.make_train_batch(proc, imgs, prompts, ["top left", "center", "bottom right", "center"])
+    groups = csd.length_groups(batch)
+    n = batch["attention_mask"].sum(1)
+    assert len(groups) == 2 and [len(g["labels"]) for g in groups] == [1, 3]  # unequal: the weighting shows
+    assert [g["input_ids"].shape[1] for g in groups] == [int(n[0]), batch["input_ids"].shape[1]]
+    pad = lambda b: int((b["attention_mask"] == 0).sum())
+    assert sum(map(pad, groups)) <= 8 and pad(batch) > 40  # only the labels' length differences stay padded
+    assert len(csd.length_groups(csd.make_train_batch(proc, imgs[:2], prompts[:1] * 2, ["top left"] * 2))) == 1
+    vlm.train()
+    params = [p for p in vlm.parameters() if p.requires_grad]
+
+    def grads(fn):
+        vlm.zero_grad(set_to_none=True)
+        loss = fn()
+        return loss.detach(), [p.grad.clone() for p in params]
+    b = {k: v for k, v in batch.items() if k != "labels"}
+    joint = grads(lambda: (lambda l: (l.backward(), l)[1])(csd.csd_loss(vlm(**b).logits, batch["labels"], 0.1)))
+    split = grads(lambda: csd.backward_step(vlm, dict(batch), 0.1, contextlib.nullcontext()))
+    torch.testing.assert_close(split[0], joint[0], rtol=1e-5, atol=1e-6)  # the full batch's mean, not a group's
+    for a, c in zip(split[1], joint[1]):
+        torch.testing.assert_close(a, c, rtol=1e-4, atol=1e-6)
+
+
 def test_image_only_batches_carry_no_instruction_and_no_position(tiny_ds, student):
     _, proc = student
     ds = data.LeRobotDataset(tiny_ds)
@@ -233,19 +265,19 @@ def trained(tiny_ds, tmp_path_factory):
 
 
 def test_ctrl_c_saves_the_finished_steps_and_resume_matches_straight(tiny_ds, trained, tmp_path, monkeypatch):
-    calls, real = [], csd.csd_loss
+    calls, real = [], csd.backward_step
 
     def interrupted_on_third(*a, **k):
         calls.append(1)
         if len(calls) == 3:
             raise KeyboardInterrupt
         return real(*a, **k)
-    monkeypatch.setattr(csd, "csd_loss", interrupted_on_third)
+    monkeypatch.setattr(csd, "backward_step", interrupted_on_third)
     out = tmp_path / "c.ckpt"
     with pytest.raises(SystemExit, match="interrupted after step 2"):
         csd.main(_flags(tiny_ds, out, 4, "--save_every", "100"))  # no scheduled save before the interrupt
     assert json.loads((out / "csd_config.json").read_text())["step"] == 2
-    monkeypatch.setattr(csd, "csd_loss", real)
+    monkeypatch.setattr(csd, "backward_step", real)
     csd.main(_flags(tiny_ds, out, 4, "--resume", "true"))
     np.testing.assert_allclose(_losses(out), _losses(trained), rtol=1e-4)
 
@@ -300,9 +332,11 @@ def test_eval_writes_manifests_and_metrics(trained, tmp_path):
     assert nat["majority"] == csd_eval.score(refs, [nat["majority_label"]] * len(refs))
     assert nat["paired"]["only_A"] + nat["paired"]["only_B"] + nat["paired"]["both"] + nat["paired"]["neither"] == 10
     assert sum(map(sum, nat["model"]["confusion"]["counts"])) == 10
-    # the held-out episode 4 is task 0's; this dataset's episodes name no suite
-    assert nat["per_task"]["model"] == [{"suite": None, "task": "pick up the red cube", "n": 10,
-                                         "correct": nat["model"]["correct"]}]
+    # the held-out episode 4 is the two-step one; this dataset's episodes name no suite
+    assert nat["per_task"]["model"] == [{"suite": None, "task": TWO_STEP, "n": 10, "correct": nat["model"]["correct"]}]
+    steps = nat["by_step"]  # its square jumps every frame: step 2 begins at the first jump, frame 1 or soon after
+    assert sum(b["n"] for b in steps) == 10 and sum(b["correct"] for b in steps) == nat["model"]["correct"]
+    assert "two-step instructions, by step" in (out / "results.md").read_text()
     for f in ("results.json", "results.md", "confusion_natural.png", "samples_natural.jsonl"):
         assert (out / f).exists(), f
     assert not (out / "curve.jsonl").exists()  # trained with the curve off: no curve to copy
@@ -409,3 +443,17 @@ def test_line_distance_measures_to_the_quantisation_boundaries():
     rows = csd_eval.by_line_distance(["center", "center", "top left"], ["center", None, "top left"], [10, 30, 700])
     assert [(b["from"], b["to"], b["n"], b["correct"]) for b in rows] == [
         (0, 25, 1, 1), (25, 50, 1, 0), (50, 100, 0, 0), (100, 200, 0, 0), (200, 1001, 1, 1)]
+
+
+def test_two_step_switch_and_the_errors_that_name_the_other_step():
+    # the first object carried right (40 units a frame) and placed at x 740; the target then jumps to the second
+    track = [(0, 620, 100), (1, 660, 100), (2, 700, 100), (3, 740, 100), (4, 740, 900), (5, 745, 900)]
+    assert csd_eval.step_switch(track) == (4, "top right", "bottom right")
+    assert csd_eval.step_switch(track[:4]) is None  # carried, never jumped
+    assert csd_eval.step_switch([(0, 100, 100), (5, 900, 900)]) is None  # a jump only between consecutive frames
+    sw = (4, "top right", "bottom right")
+    refs = ["top left", "top left", "top right", "bottom right", "bottom right", "center"]
+    preds = ["top left", "bottom right", "center", "top right", "bottom right", "top left"]
+    rows = csd_eval.by_step(refs, preds, [0, 1, 2, 4, 5, 3], [sw, sw, sw, sw, sw, None])  # the last: no switch
+    assert rows == [{"step": 1, "n": 3, "correct": 1, "other_step": 1},  # frame 1 named the second object
+                    {"step": 2, "n": 2, "correct": 1, "other_step": 1}]  # frame 4 still the placed first one

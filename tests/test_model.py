@@ -132,11 +132,13 @@ def test_save_load_reproduces_actions_bit_for_bit(policy, tmp_path):
 
 
 def test_named_tiny_geometries_set_the_image_tokens(tmp_path):
-    for name, n, width, depth in (("tiny", 16, 128, 2), ("tiny64", 64, 128, 2), ("tiny64p8", 64, 128, 2),
-                                  ("tiny64w", 64, 256, 2), ("tiny64p8w", 64, 256, 2)):  # tokens per 128 px camera
+    for name, n, width, vwidth, depth in (("tiny", 16, 128, 128, 2), ("tiny64", 64, 128, 128, 2),
+                                          ("tiny64p8", 64, 128, 128, 2), ("tiny64w", 64, 256, 128, 2),
+                                          ("tiny64p8w", 64, 256, 128, 2), ("tiny64ww", 64, 256, 256, 2)):
         vlm, proc = M.load_vlm(name)
-        assert M.image_seq_len(vlm.config) == n == proc.image_seq_len
+        assert M.image_seq_len(vlm.config) == n == proc.image_seq_len  # tokens per 128 px camera
         assert vlm.config.text_config.hidden_size == width  # text model width
+        assert vlm.config.vision_config.hidden_size == vwidth  # vision tower width
         assert len(vlm.model.vision_model.encoder.layers) == depth  # vision tower layers
     torch.manual_seed(0)
     p = M.XSVLA(M.XSVLAConfig.preset("tiny", vlm="tiny64", **SMALL)).eval()  # 64 px: 4x4 patches, no shuffle
