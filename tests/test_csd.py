@@ -1,8 +1,12 @@
 """csd.py and teacher.py: quantisation, flip table, sampling weights, label-token loss, parsers, the Qwen3-VL teacher path on a
-tiny random model, a 2-step run that resumes, the learning curve (eval does not disturb training); csd_eval.py: `csd.py --eval` on a tiny dataset."""
+tiny random model, a 2-step run that resumes, two processes under torchrun, the learning curve (eval does not disturb training); csd_eval.py: `csd.py --eval` on a tiny dataset."""
 import contextlib
 import json
+import os
+import subprocess
+import sys
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -280,6 +284,18 @@ def test_ctrl_c_saves_the_finished_steps_and_resume_matches_straight(tiny_ds, tr
     monkeypatch.setattr(csd, "backward_step", real)
     csd.main(_flags(tiny_ds, out, 4, "--resume", "true"))
     np.testing.assert_allclose(_losses(out), _losses(trained), rtol=1e-4)
+
+
+def test_torchrun_two_processes_gloo(tiny_ds, tmp_path):
+    """Two processes under torchrun (gloo): the length groups' no_sync path trains, saves once, logs once."""
+    out = tmp_path / "ddp.ckpt"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+           str(Path(csd.__file__)), *_flags(tiny_ds, out, 2)]
+    env = {**os.environ, "CUDA_VISIBLE_DEVICES": "", "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    assert "2 process(es)" in r.stdout and json.loads((out / "csd_config.json").read_text())["step"] == 2
+    assert [r["step"] for r in _records(out) if "loss" in r] == [1, 2]  # only rank 0 wrote
 
 
 def test_two_steps_then_resume_matches_four_straight(tiny_ds, trained, tmp_path):
