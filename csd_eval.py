@@ -152,15 +152,16 @@ def by_line_distance(refs: list[str], preds: list[str | None], dists: list[float
     return rows
 
 
-STEP_JUMP = 60  # teacher units between consecutive labelled frames: the target changed object, it did not move
+STEP_JUMP = 60  # teacher units between consecutive frames: the target changed object, it did not move
 
 
 def step_switch(track: list[tuple[int, float, float]]) -> tuple[int, str, str] | None:
-    """For a two-step instruction ("... and then ..."), its episode's labelled track [(frame, x, y)] in frame
-    order -> (the first frame of step 2, step 1's label just before it, step 2's label at it), or None without
-    a jump. A carried object moves a few units a frame; the target jumps when the first object is placed and the
-    earliest unfinished step names the second, so the first jump of more than STEP_JUMP units between two
-    consecutive frames is the switch (across frames the teacher did not label, the carried object moves too)."""
+    """For a two-step instruction ("... and then ..."), its episode's recorded target track [(frame, x, y)] in
+    frame order -> (the first frame of step 2, step 1's label just before it, step 2's label at it), or None
+    without a jump. A carried object moves a few units a frame; the target jumps when the first object is placed
+    and the earliest unfinished step names the second, so the first jump of more than STEP_JUMP units between
+    two consecutive frames is the switch (a teacher's labels skip frames, across which the carried object moves
+    too: evaluate reads the recorded annotation.target_center, every frame)."""
     for (f0, x0, y0), (f1, x1, y1) in zip(track, track[1:]):
         if f1 == f0 + 1 and math.hypot(x1 - x0, y1 - y0) > STEP_JUMP:
             return f1, quantize(x0, y0), quantize(x1, y1)
@@ -263,9 +264,9 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
     switch = {}  # two-step episodes of the manifests: where the target moves to the second object (embedded data:
     if data.TARGET_CENTER_KEY in ds.features:  # the simulator's target of every frame; a teacher skips some)
         centers, episode = ds.column(data.TARGET_CENTER_KEY), ds.column("episode_index")
+        episodes = {x["episode_index"]: x for x in ds.episodes}
         for e in {r["episode_index"] for man in manifests.values() for r in man}:
-            ep = next(x for x in ds.episodes if x["episode_index"] == e)
-            if " and then " in " ".join(ep.get("tasks", [])):
+            if " and then " in " ".join(episodes[e].get("tasks", [])):
                 switch[e] = step_switch([(f, *centers[i]) for f, i in enumerate(np.flatnonzero(episode == e))])
     for name, man in manifests.items():
         if not man:
