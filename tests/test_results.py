@@ -199,6 +199,35 @@ def test_figure_written_with_bars(tree):
         assert results.PALETTE[stems.index(stem)] in colors
 
 
+def test_readme_keeps_full_csd_tables_for_the_default_and_the_best_only(tree):
+    def res(ckpt, micro, dataset="demos/tabletop"):
+        k = round(500 * micro)
+        score = {"n": 500, "correct": k, "micro": micro, "macro": micro / 2,
+                 "per_class": {"center": {"n": 500, "correct": k}}}
+        man = {"n": 500, "majority_label": "center", "model": score, "majority": {**score, "micro": 0.15},
+               "untrained": score}
+        return {"checkpoint": ckpt, "dataset": dataset, "manifests": {"natural": man}}
+    for name, ckpt, micro in (("default", "csd.ckpt", 0.378), ("a_best", "best.ckpt", 0.724),
+                              ("b_mid", "mid.ckpt", 0.5)):
+        write(tree / f"results/csd/{name}/results.json", res(ckpt, micro))
+    write(tree / "results/csd/b_mid/results.md", "# mid\n")
+    readme = tree / "README.md"
+    readme.write_text(f"{results.BEGIN}\n{results.END}\n")
+    full = results.main(["--results", str(tree / "results"), "--readme", str(readme)])
+    text = readme.read_text()
+    for md in (full, text):  # every checkpoint's summary row, in load order (default first)
+        assert row(md, "`csd.ckpt`")[:5] == ["`csd.ckpt`", "demos/tabletop", "37.8 / 18.9", "-", "15.0"]
+        assert row(md, "`mid.ckpt`")[2] == "50.0 / 25.0"
+        assert md.index("| `csd.ckpt` |") < md.index("| `best.ckpt` |") < md.index("| `mid.ckpt` |")
+    assert row(text, "`mid.ckpt`")[-1] == "results/csd/b_mid/results.md"  # its own markdown where there is one
+    assert row(text, "`best.ckpt`")[-1] == "results/csd/a_best/results.json"
+    heads = lambda md: [line for line in md.splitlines() if line.startswith("#### `")]
+    assert len(heads(full)) == 3  # RESULTS.md: every checkpoint's full tables
+    assert [h.split("`")[1] for h in heads(text)] == ["csd.ckpt", "best.ckpt"]  # README: the default and the best
+    assert "Full tables below for 2 of the 3 checkpoints" in text and "(results/RESULTS.md)" not in text
+    assert "results/RESULTS.md" in text and "Full tables below" not in full
+
+
 def test_csd_and_latent_sections_beside_the_paper(tree):
     score = lambda k, n: {"n": n, "correct": k, "micro": k / n, "macro": k / n,
                           "per_class": {"center": {"n": n, "correct": k, "acc": k / n}}}
