@@ -14,11 +14,14 @@ Run: python bench.py --preset tiny      python bench.py --preset paper --repeats
 import argparse
 import json
 import os
+import platform
+import re
 import resource
 import statistics
 import time
 from contextlib import nullcontext
 from dataclasses import dataclass, fields
+from pathlib import Path
 
 import torch
 
@@ -71,6 +74,15 @@ def timed(fn, repeats: int, device) -> float:
             torch.cuda.synchronize()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def cpu_name() -> str:
+    """e.g. "cpu (AMD EPYC; AVX2; bf16 matmul no)": figures from two CPUs of this project differ by the last part."""
+    cpuinfo = Path("/proc/cpuinfo")
+    models = re.findall(r"^model name\s*:\s*(.+)$", cpuinfo.read_text(), re.M) if cpuinfo.is_file() else []
+    model = models[0].strip() if models else platform.processor() or "unknown"
+    bf16 = "yes" if M.cpu_bf16_matmul() else "no"
+    return f"cpu ({model}; {torch.backends.cpu.get_cpu_capability()}; bf16 matmul {bf16})"
 
 
 def chunk_bf16(policy, batch: dict, noise, device):
@@ -175,7 +187,7 @@ def main():
     print(f"matmul TFLOP/s: {calibration}")
     peak = (torch.cuda.max_memory_allocated(device) / 2 ** 20 if device.type == "cuda"
             else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
-    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
     print(json.dumps({"preset": bc.preset, "params_total": n_total, "params_trainable": n_train,
                       "chunk_latency_s": latency, "train_step_s": train, "batch": bc.batch,
                       "peak_memory_mb": round(peak, 1), "device": name, "threads": torch.get_num_threads(),

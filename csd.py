@@ -28,7 +28,7 @@ pretraining does not carry a label from one prompt to another (measured: 81 % on
 training prompt, 48 % with the eval prompt). `tiny_1h` is the same with 12,000 steps. Both score the learning
 curve every 500 steps (`paper`: every 2,000, with each checkpoint) on 128 + 128 frames, not 200 + 200: measured
 on 2 shared CPU cores (csd.ckpt, one thread), 200 + 200 took 8 s, 3.5-4 % of a 500-step interval; 128 + 128 ~4 s.
-Training runs under bf16 autocast on CUDA and for `paper` on CPU, in fp32 for the tiny presets on CPU (`--dtype`;
+Training runs under bf16 autocast on CUDA and for `paper` on a CPU with bf16 matmuls (AMX), in fp32 for the tiny presets on CPU (`--dtype`;
 the rule is model.use_bf16, shared with lfm.py); evaluation and the curve run in fp32.
 
 Choices where the paper is silent (the teacher's are in teacher.py): the teacher labels only the frames CSD

@@ -29,8 +29,9 @@ Choices where the paper is silent (named, with their source):
   demos (64 px, batch 16, KL summed over 32 latent dims) the held-out z = 0 flow loss exceeded
   the posterior-z one by +149 % at 1e-4 and +56 % at 1e-3 after 800 steps (the decoder leans
   on z), by <= 0.4 % at 3e-3 (KL 0.09-0.26 nats) and at 1e-2 (KL 0.01: collapsed).
-- bf16 autocast: on CUDA, and on CPU for the paper geometry (AMX); the tiny preset measured
-  about 2x slower in bf16 than fp32 on this CPU, so it trains in fp32 there (--dtype to force;
+- bf16 autocast: on CUDA, and on CPU for the paper geometry where the CPU has AMX or AVX-512
+  BF16 (model.cpu_bf16_matmul); the tiny preset measured about 2x slower in bf16 than fp32 on
+  the project's Intel CPU, so it trains in fp32 there (--dtype to force;
   the rule is model.use_bf16, which csd.py shares).
 - the tiny preset keeps the paper's ratio of KL warmup to training length (10k / 160k = 1/16)
   and says so at start.

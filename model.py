@@ -193,16 +193,23 @@ def flag_bool(s: str) -> bool:
     raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
 
 
+def cpu_bf16_matmul() -> bool:
+    """Whether this CPU multiplies bf16 in hardware (AMX tiles or AVX-512 BF16); without either, oneDNN converts."""
+    probes = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")  # torch.cpu's own checks (private, hence getattr)
+    return any(getattr(torch.cpu, name, lambda: False)() for name in probes)
+
+
 def use_bf16(dtype: str, device: torch.device, paper_scale: bool) -> bool:
     """--dtype auto | fp32 | bf16 (autocast) for lfm.py and csd.py. auto: bf16 on CUDA where supported, and on CPU
-    for the paper geometry (AMX: bf16 matmuls about 3.5x fp32 there, bench.py); fp32 for the tiny models on CPU,
-    where bf16 measured about 2x slower for lfm.py's policy and 17 % faster for the tiny64w CSD student at the same
-    accuracy (README, "Measured figures"), kept fp32 there so the recorded CSD figures stay comparable."""
+    for the paper geometry where the CPU has bf16 matmuls (AMX: about 3.5x fp32 there, bench.py); fp32 for the tiny
+    models on CPU, where bf16 measured about 2x slower for lfm.py's policy and 17 % faster for the tiny64w CSD
+    student at the same accuracy (README, "Measured figures"), kept fp32 there so the recorded CSD figures stay
+    comparable."""
     if dtype != "auto":
         return dtype == "bf16"
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
-    return paper_scale
+    return paper_scale and cpu_bf16_matmul()
 
 
 def tiny_corpus(extra_corpus=()) -> list[str]:

@@ -316,10 +316,16 @@ def test_two_steps_then_resume_matches_four_straight(tiny_ds, trained, tmp_path)
         csd.main(_flags(tiny_ds, tmp_path / "none.ckpt", 2, "--resume", "true"))
 
 
-def test_dtype_picks_the_autocast_and_bf16_trains_on_cpu(tiny_ds, trained, tmp_path, capsys):
+def test_dtype_picks_the_autocast_and_bf16_trains_on_cpu(tiny_ds, trained, tmp_path, capsys, monkeypatch):
     import model
     cpu = torch.device("cpu")
-    assert not model.use_bf16("auto", cpu, paper_scale=False) and model.use_bf16("auto", cpu, paper_scale=True)
+    assert not model.use_bf16("auto", cpu, paper_scale=False)
+    assert model.use_bf16("auto", cpu, paper_scale=True) == model.cpu_bf16_matmul()  # AMX / AVX-512 BF16 only
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
+    assert model.cpu_bf16_matmul() and model.use_bf16("auto", cpu, paper_scale=True)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    assert not model.use_bf16("auto", cpu, paper_scale=True)  # an AVX2-only CPU: bf16 would be converted, fp32
     assert model.use_bf16("bf16", cpu, False) and not model.use_bf16("fp32", cpu, True)
     capsys.readouterr()
     csd.main(_flags(tiny_ds, tmp_path / "bf16.ckpt", 4, "--dtype", "bf16"))
