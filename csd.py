@@ -540,6 +540,15 @@ def curve_point(vlm, processor, ds, samples, cfg: CSDConfig, device, step: int, 
     return rec
 
 
+def log_step(log_path: Path, step: int, loss, gnorm, lr: float, t0: float, c0: float) -> dict:
+    """One metrics.jsonl record; cpu_s is the process's CPU time, the honest figure on a shared machine."""
+    rec = {"step": step, "loss": round(loss.item(), 5), "grad_norm": round(gnorm.item(), 4), "lr": lr,
+           "elapsed_s": round(time.time() - t0, 1), "cpu_s": round(time.process_time() - c0, 1)}
+    with open(log_path, "a") as f:
+        f.write(json.dumps(rec) + "\n")
+    return rec
+
+
 def _interrupt(signum, frame):
     raise KeyboardInterrupt
 
@@ -585,11 +594,7 @@ def train(cfg: CSDConfig) -> Path:
             opt.step()
             done = step + 1
             if rank == 0 and (done % cfg.log_every == 0 or done == cfg.steps):
-                rec = {"step": done, "loss": round(loss.item(), 5), "grad_norm": round(gnorm.item(), 4),
-                       "lr": opt.param_groups[0]["lr"], "elapsed_s": round(time.time() - t0, 1),
-                       "cpu_s": round(time.process_time() - c0, 1)}  # process CPU time: honest on a shared machine
-                with open(log_path, "a") as f:
-                    f.write(json.dumps(rec) + "\n")
+                rec = log_step(log_path, done, loss, gnorm, opt.param_groups[0]["lr"], t0, c0)
                 postfix.update(loss=f"{rec['loss']:.4f}", gnorm=f"{rec['grad_norm']:.2f}", lr=f"{rec['lr']:.1e}")
                 bar.set_postfix(postfix)
             smoke_over = cfg.smoke > 0 and time.time() - t0 > cfg.smoke
