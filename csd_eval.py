@@ -153,6 +153,7 @@ def by_line_distance(refs: list[str], preds: list[str | None], dists: list[float
 
 
 STEP_JUMP = 60  # teacher units between consecutive frames: the target changed object, it did not move
+SWITCH_BINS = (-60, -20, 0, 20, 60)  # frame offsets from the switch that around_switch's rows begin at (with -inf)
 
 
 def step_switch(track: list[tuple[int, float, float]]) -> tuple[int, str, str] | None:
@@ -182,6 +183,21 @@ def by_step(refs: list[str], preds: list[str | None], frames: list[int], switche
         row["correct"] += r == p
         row["other_step"] += r != p and p == (sw[2] if step == 1 else sw[1])
     return list(rows.values())
+
+
+def around_switch(refs: list[str], preds: list[str | None], frames: list[int], switches: list[tuple | None]) -> list[dict]:
+    """by_step's frames binned by their offset from the switch (frame - switch frame, SWITCH_BINS): rows {"from",
+    "to", "n", "correct", "other_step"}, "from" None for the open first bin and "to" None for the last."""
+    edges = [None, *SWITCH_BINS, None]
+    rows = [{"from": a, "to": b, "n": 0, "correct": 0, "other_step": 0} for a, b in zip(edges, edges[1:])]
+    for r, p, f, sw in zip(refs, preds, frames, switches):
+        if sw is None:
+            continue
+        row = rows[sum(f - sw[0] >= e for e in SWITCH_BINS)]
+        row["n"] += 1
+        row["correct"] += r == p
+        row["other_step"] += r != p and p == (sw[2] if f < sw[0] else sw[1])
+    return rows
 
 
 def paired(refs, a, b) -> dict:
@@ -233,6 +249,8 @@ def markdown_report(res: dict) -> str:
             f"{b['from']}-{b['to']} {b['correct']}/{b['n']}" for b in m.get("by_line_distance", []))]
         lines += ["", "two-step instructions, by step (errors naming the other step's object): " + ", ".join(
             f"step {b['step']} {b['correct']}/{b['n']} ({b['other_step']})" for b in m["by_step"])] if "by_step" in m else []
+        lines += ["", "the same by frames from the switch: " + ", ".join(
+            f"{b['from']}..{b['to']} {b['correct']}/{b['n']}" for b in m["around_switch"])] if "around_switch" in m else []
         lines += ["", "prediction distribution: " + ", ".join(f"{k} {v}" for k, v in m["model"]["pred_dist"].items()),
                   "", f"paired (A = checkpoint, B = {baseline_label(res)}): " + ", ".join(f"{k} {v}" for k, v in m["paired"].items()), ""]
     return "\n".join(lines)
@@ -286,7 +304,9 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
         m["by_line_distance"] = by_line_distance(refs, preds["model"], dists)
         switches = [switch.get(r["episode_index"]) for r in man]
         if any(switches):
-            m["by_step"] = by_step(refs, preds["model"], [r["frame_index"] for r in man], switches)
+            frames = [r["frame_index"] for r in man]
+            m["by_step"] = by_step(refs, preds["model"], frames, switches)
+            m["around_switch"] = around_switch(refs, preds["model"], frames, switches)
         res["manifests"][name] = m
         with open(folder / f"samples_{name}.jsonl", "w") as f:
             for j, r in enumerate(man):

@@ -373,6 +373,17 @@ def by_step_md(rows: list[dict]) -> list[str]:
                                             body)]
 
 
+def around_switch_md(rows: list[dict]) -> list[str]:
+    """The same frames by their offset from the switch (csd_eval.around_switch)."""
+    span = lambda b: (f"< {b['to']}" if b["from"] is None else f">= {b['from']}" if b["to"] is None
+                      else f"{b['from']} to {b['to'] - 1}")
+    body = [[span(b), str(b["n"]), f"{b['correct']}/{b['n']} ({100 * b['correct'] / b['n']:.1f} %)" if b["n"] else "-",
+             f"{b['other_step']} of {b['n'] - b['correct']}"] for b in rows]
+    return ["The same frames by their offset from the switch (frames; negative: before the first object is placed).",
+            "", *table(["frames from the switch", "frames", "CSD student", "errors naming the other step's object"],
+                       body)]
+
+
 def manifest_md(name: str, m: dict, baseline: str) -> list[str]:
     """Scores and per-class accuracy of one manifest, ours beside the paper's ("-" where the paper has none)."""
     paper = PAPER_CSD.get(name, {})
@@ -391,7 +402,8 @@ def manifest_md(name: str, m: dict, baseline: str) -> list[str]:
             *table(["reference label", "samples", "correct", "accuracy", "paper: samples", "correct", "accuracy"],
                    classes), *(by_suite_md(m["per_task"], baseline) if "per_task" in m else []),
             *(line_distance_md(m["by_line_distance"]) if "by_line_distance" in m else []),
-            *(by_step_md(m["by_step"]) if "by_step" in m else [])]
+            *(by_step_md(m["by_step"]) if "by_step" in m else []),
+            *(around_switch_md(m["around_switch"]) if "around_switch" in m else [])]
 
 
 def csd_summary_md(csd: list[tuple[Path, dict]], link) -> list[str]:

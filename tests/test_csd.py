@@ -479,3 +479,8 @@ def test_two_step_switch_and_the_errors_that_name_the_other_step():
     rows = csd_eval.by_step(refs, preds, [0, 1, 2, 4, 5, 3], [sw, sw, sw, sw, sw, None])  # the last: no switch
     assert rows == [{"step": 1, "n": 3, "correct": 1, "other_step": 1},  # frame 1 named the second object
                     {"step": 2, "n": 2, "correct": 1, "other_step": 1}]  # frame 4 still the placed first one
+    far = [0, 1, 2, 4, 5 + 80, 3]  # frame 85: 81 frames after the switch, in the last bin
+    rows = csd_eval.around_switch(refs, preds, far, [sw, sw, sw, sw, sw, None])
+    assert [(b["from"], b["to"]) for b in rows] == [(None, -60), (-60, -20), (-20, 0), (0, 20), (20, 60), (60, None)]
+    assert [(b["n"], b["correct"], b["other_step"]) for b in rows] == [
+        (0, 0, 0), (0, 0, 0), (3, 1, 1), (1, 0, 1), (0, 0, 0), (1, 1, 0)]  # -4..-2; frame 4 is offset 0

@@ -240,7 +240,10 @@ def test_csd_and_latent_sections_beside_the_paper(tree):
              "untrained": [{"suite": "tabletop_object", "task": "put the red cube in the basket", "n": 10,
                             "correct": 0}]},
          "by_line_distance": [{"from": 0, "to": 25, "n": 8, "correct": 2}, {"from": 25, "to": 50, "n": 0, "correct": 0}],
-         "by_step": [{"step": 1, "n": 10, "correct": 6, "other_step": 3}, {"step": 2, "n": 0, "correct": 0, "other_step": 0}]}
+         "by_step": [{"step": 1, "n": 10, "correct": 6, "other_step": 3}, {"step": 2, "n": 0, "correct": 0, "other_step": 0}],
+         "around_switch": [{"from": None, "to": -60, "n": 4, "correct": 1, "other_step": 2},
+                           {"from": 0, "to": 20, "n": 0, "correct": 0, "other_step": 0},
+                           {"from": 60, "to": None, "n": 2, "correct": 2, "other_step": 0}]}
     write(tree / "results/csd/default/results.json", {"checkpoint": "csd.ckpt", "untrained_model": "tiny",
                                                        "manifests": {"natural": m}})
     Image.new("RGB", (4, 4)).save(tree / "results/csd/default/confusion_natural.png")
@@ -256,6 +259,8 @@ def test_csd_and_latent_sections_beside_the_paper(tree):
     assert row(md, "0-25") == ["0-25", "8", "2/8 (25.0 %)"] and row(md, "25-50") == ["25-50", "0", "-"]
     assert row(md, "1 (first object)") == ["1 (first object)", "10", "6/10 (60.0 %)", "3 of 4"]
     assert row(md, "2 (second object)")[1:3] == ["0", "-"]
+    assert row(md, "< -60") == ["< -60", "4", "1/4 (25.0 %)", "2 of 3"] and row(md, "0 to 19")[1:3] == ["0", "-"]
+    assert row(md, ">= 60")[2] == "2/2 (100.0 %)"
     assert row(md, "untrained (tiny)")[1] == "0/500" and "| suite | frames | CSD student | untrained (tiny) |" in md
     write(tree / "results/csd/default/results.json", {"checkpoint": "csd.ckpt", "untrained_model": "b.ckpt",
                                                        "compare": True, "manifests": {"natural": m}})
