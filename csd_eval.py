@@ -172,17 +172,12 @@ def step_switch(track: list[tuple[int, float, float]]) -> tuple[int, str, str] |
 def by_step(refs: list[str], preds: list[str | None], frames: list[int], switches: list[tuple | None]) -> list[dict]:
     """Rows {"step", "n", "correct", "other_step"} over the frames of two-step episodes (switch known): accuracy
     before and after the switch, and how many errors name the other step's object where it stood at the switch
-    (before: the second object, not yet touched; after: the first, just placed). The rest look elsewhere."""
-    rows = {s: {"step": s, "n": 0, "correct": 0, "other_step": 0} for s in (1, 2)}
-    for r, p, f, sw in zip(refs, preds, frames, switches):
-        if sw is None:
-            continue
-        step = 1 if f < sw[0] else 2
-        row = rows[step]
-        row["n"] += 1
-        row["correct"] += r == p
-        row["other_step"] += r != p and p == (sw[2] if step == 1 else sw[1])
-    return list(rows.values())
+    (before: the second object, not yet touched; after: the first, just placed). The rest look elsewhere. The sums
+    of around_switch's bins on either side of 0 (one of SWITCH_BINS)."""
+    bins = around_switch(refs, preds, frames, switches)
+    sides = ((1, [b for b in bins if b["to"] is not None and b["to"] <= 0]),
+             (2, [b for b in bins if b["from"] is not None and b["from"] >= 0]))
+    return [{"step": s, **{k: sum(b[k] for b in part) for k in ("n", "correct", "other_step")}} for s, part in sides]
 
 
 def around_switch(refs: list[str], preds: list[str | None], frames: list[int], switches: list[tuple | None]) -> list[dict]:
