@@ -425,9 +425,9 @@ def csd_md(csd: list[tuple[Path, dict]], link, detail=lambda path, res: True) ->
         return ["CSD diagnostics: not run (`python csd.py --eval csd.ckpt --eval_out results/csd/default`)", ""]
     out = ["Paper: App. B, Qwen3-VL-4B labels on LIBERO episodes 80-99, SmolVLM2-256M after 10,000 CSD steps.", "",
            *csd_summary_md(csd, link)]
-    skipped = [res["checkpoint"] for path, res in csd if not detail(path, res)]
-    if skipped:
-        out += [f"Full tables below for {len(csd) - len(skipped)} of the {len(csd)} checkpoints; every "
+    shown = sum(bool(detail(path, res)) for path, res in csd)
+    if shown < len(csd):
+        out += [f"Full tables below for {shown} of the {len(csd)} checkpoints; every "
                 f"checkpoint's, with its confusion matrices: {link(csd[0][0].parents[2] / 'RESULTS.md')} (and each run's "
                 "own results.md).", ""]
     for path, res in csd:
