@@ -179,6 +179,8 @@ def test_readme_block_replaced_rest_unchanged(tree, capsys):
     text = readme.read_text()
     assert text.startswith(head + results.BEGIN + "\n") and text.endswith(results.END + tail)
     assert "old numbers" not in text and "| CSD w/o LFM | 30 [11, 60] |" in text
+    assert "| reduced_csd3000_lfm1000 |" in md and "| reduced_csd3000_lfm1000 |" not in text  # one suite only
+    assert "1 more run on fewer suites (the spatial-suite studies): [results/RESULTS.md](results/RESULTS.md)" in text
     assert "(results/success.png)" in text and "(success.png)" in md  # links relative to each file
     results.main(["--results", str(tree / "results"), "--readme", str(readme)])
     assert readme.read_text() == text  # idempotent
@@ -188,15 +190,17 @@ def test_readme_block_replaced_rest_unchanged(tree, capsys):
     assert readme.read_text() == "no markers here\n" and "README left untouched" in capsys.readouterr().out
 
 
-def test_figure_written_with_bars(tree):
+def test_figure_one_row_per_four_suite_run(tree):
     results.main(["--results", str(tree / "results"), "--readme", ""])
     img = Image.open(tree / "results/success.png").convert("RGB")
-    assert img.size == (results.FIG_W, results.FIG_H)
-    colors = {c for _, c in img.getcolors(maxcolors=1 << 20)}
-    runs = [r.stem for r in results.load_sim(tree / "results/sim") if r.d]
-    stems = [*results.VARIANTS, "reduced_csd3000_lfm1000"]
-    for stem in runs:  # every run variant's bar colour is drawn
-        assert results.PALETTE[stems.index(stem)] in colors
+    rows = [r for r in results.load_sim(tree / "results/sim") if r.d and results.four_suites(r)]
+    assert [r.stem for r in rows] == ["expert", "csd_only"]  # the one-suite run has no row
+    assert img.size == (results.FIG_W, results.FIG_TOP + 2 * results.FIG_ROW_H + 40)
+    px = lambda row, col, v: img.getpixel(tuple(round(c) for c in results.figure_xy(row, col, v)))
+    assert px(0, 0, 1.0) == results.FIG_COLORS["anchor"]  # the expert: 100 % on Spatial
+    assert px(1, 0, 0.3) == results.FIG_COLORS["paper"]  # csd_only: 3 of 10 on Spatial
+    assert px(1, 1, 1.0) == results.FIG_COLORS["paper"] and px(1, 4, 0.45) == results.FIG_COLORS["paper"]
+    assert px(1, 0, 0.9) != results.FIG_COLORS["paper"]  # no dot where the rate is not
 
 
 def test_readme_keeps_full_csd_tables_for_the_default_and_the_best_only(tree):
@@ -224,7 +228,8 @@ def test_readme_keeps_full_csd_tables_for_the_default_and_the_best_only(tree):
     heads = lambda md: [line for line in md.splitlines() if line.startswith("#### `")]
     assert len(heads(full)) == 3  # RESULTS.md: every checkpoint's full tables
     assert [h.split("`")[1] for h in heads(text)] == ["csd.ckpt", "best.ckpt"]  # README: the default and the best
-    assert "Full tables below for 2 of the 3 checkpoints" in text and "(results/RESULTS.md)" not in text
+    line = next(x for x in text.splitlines() if x.startswith("Full tables below for 2 of the 3 checkpoints"))
+    assert "results/RESULTS.md" in line and "(results/RESULTS.md)" not in line
     assert "results/RESULTS.md" in text and "Full tables below" not in full
 
 
