@@ -25,6 +25,7 @@ from pathlib import Path
 
 import torch
 
+import backbone
 import model as M
 
 
@@ -107,8 +108,8 @@ def csd_step_s(name: str, batch: int, repeats: int, device) -> tuple[dict, int]:
     import numpy as np
 
     import csd
-    if name not in M.TINY_GEOMETRIES:
-        raise SystemExit(f"--csd {name!r}: expected one of {', '.join(M.TINY_GEOMETRIES)} (a paper-size student "
+    if name not in backbone.TINY_GEOMETRIES:
+        raise SystemExit(f"--csd {name!r}: expected one of {', '.join(backbone.TINY_GEOMETRIES)} (a paper-size student "
                          "needs its hub processor)")
     instruction = "put the red cube left of the plate in the basket"
     vlm, proc = csd.load_student(name, 0, 0, [csd.TRAIN_PROMPT, csd.EVAL_PROMPT, instruction])

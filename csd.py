@@ -38,7 +38,7 @@ end token (which is why the paper's student copies prompt text after its label);
 the words left/right in its instruction ("the cube left of the plate" would otherwise name another cube);
 `--image_only` asks "What does this image show?" and trains on the fixed answer "robot manipulation" (App.
 ablation: same images, no instruction, no position); for `--vlm tiny` the tokenizer also learns the prompts and
-the dataset's instructions (model.load_vlm's extra_corpus; the checkpoint carries it); each batch runs as two
+the dataset's instructions (backbone.load_vlm's extra_corpus; the checkpoint carries it); each batch runs as two
 forward passes, its rows grouped by length (`length_groups`: the same loss and gradient, without padding the
 training prompt's rows to App. B's longer prompt). The eval's own choices
 (the untrained model, the manifests' seeds and reuse) are in csd_eval.py's docstring.
@@ -95,7 +95,7 @@ def parse_label(text: str) -> str | None:
 @dataclass
 class CSDConfig:
     preset: str = "auto"  # auto (tiny for --vlm tiny, else paper) | tiny | tiny_1h | paper
-    vlm: str = "tiny"  # student: "tiny" (or tiny64 ..., model.TINY_GEOMETRIES) or a SmolVLM hub id / folder
+    vlm: str = "tiny"  # student: "tiny" (or tiny64 ..., backbone.TINY_GEOMETRIES) or a SmolVLM hub id / folder
     dataset: str = data.DEFAULT_DATASET  # LeRobot dataset folder or hub id (the default is recorded if missing)
     image_key: str = data.LIBERO_IMAGE_KEYS[0]  # the camera the teacher and student see (agentview)
     teacher: str = "oracle"  # oracle | a Qwen3-VL hub id or folder
@@ -177,7 +177,8 @@ PRESETS = {
 
 def parse_config(argv=None) -> tuple[CSDConfig, dict]:
     """Flat flags from CSDConfig's fields; the preset fills the fields not given on the command line."""
-    from model import TINY_GEOMETRIES, flag_bool
+    from backbone import TINY_GEOMETRIES
+    from model import flag_bool
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     for f in dataclasses.fields(CSDConfig):
         # a bool flag alone means true (`--resume`); `--flag 0` / `--flag false` turns a default-on flag off
@@ -397,14 +398,14 @@ def setup_distributed(device_name: str) -> tuple[int, int, torch.device]:
 
 
 def load_student(name: str, image_size: int, seed: int, corpus=()):
-    """(vlm, processor) from model.load_vlm: "tiny" (seeded random init; its tokenizer also learns `corpus`, the
+    """(vlm, processor) from backbone.load_vlm: "tiny" (seeded random init; its tokenizer also learns `corpus`, the
     prompts and instructions, so they cost fewer tokens), a hub id or a CSD checkpoint (its own tokenizer)."""
-    import model
+    import backbone
     torch.manual_seed(seed)
     try:
-        vlm, proc = model.load_vlm(name, image_size or None, extra_corpus=tuple(corpus)) if name in \
-            model.TINY_GEOMETRIES else \
-            model.load_vlm(name, image_size or None)
+        vlm, proc = backbone.load_vlm(name, image_size or None, extra_corpus=tuple(corpus)) if name in \
+            backbone.TINY_GEOMETRIES else \
+            backbone.load_vlm(name, image_size or None)
         proc.image_processor.do_image_splitting = False  # one image at the model's size (SmolVLA feeds it so)
         return vlm, proc
     except OSError as e:

@@ -1,8 +1,9 @@
 """XS-VLA policy: truncated SmolVLM backbone, CVAE latent intent, latent flow-matching action expert.
 
 Implements the paper's Method §Stage 2 and App. A.1 "Transfer" / App. A.2 (values in ../shared/SPEC.md):
-  backbone   SmolVLMForConditionalGeneration (transformers), text model cut to its first `num_vlm_layers`
-             layers (`truncate_text_layers`), LM head discarded; `load_csd_backbone` copies a stage-1 checkpoint.
+  backbone   SmolVLMForConditionalGeneration (transformers; loaded by backbone.py from a hub id, a folder or a
+             tiny geometry), text model cut to its first `num_vlm_layers` layers (`truncate_text_layers`), LM head
+             discarded; `load_csd_backbone` copies a stage-1 checkpoint.
   CVAE       q(z | A, c): [CLS] + detached state + detached chunk -> d_model 256, sinusoidal positions,
              time-major pre-LN encoder, linear head -> (mu, logvar), z = mu + exp(logvar / 2) * eps.
              Inference bypasses it: z = 0 (the prior mean).
@@ -62,58 +63,9 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 from torch import nn
-from transformers import (AutoTokenizer, PreTrainedTokenizerFast, SmolVLMConfig, SmolVLMForConditionalGeneration,
-                          SmolVLMProcessor, processing_utils)
-from transformers.models.smolvlm.image_processing_pil_smolvlm import SmolVLMImageProcessorPil
-from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoProcessor
-from transformers.video_processing_utils import VideoProcessorMixin
+from transformers import SmolVLMConfig, SmolVLMForConditionalGeneration
 
-# transformers 5.27 exports VideoProcessorMixin only when torchvision is installed, yet SmolVLMProcessor's type
-# check looks it up on the module object processing_utils holds; exposing it there lets the processor be built
-# on this torchvision-free stack (a no-op where torchvision is installed).
-if not hasattr(processing_utils.transformers_module, "VideoProcessorMixin"):
-    processing_utils.transformers_module.VideoProcessorMixin = VideoProcessorMixin
-
-PAPER_VLM = "HuggingFaceTB/SmolVLM2-256M-Video-Instruct"
-SMOLVLM2_256M = dict(  # the hub config's geometry (DESIGN.md), so `pretrained=False` builds it with no download
-    text_config=dict(model_type="llama", hidden_size=576, intermediate_size=1536, num_hidden_layers=30,
-                     num_attention_heads=9, num_key_value_heads=3, head_dim=64, vocab_size=49280, rms_norm_eps=1e-5,
-                     rope_theta=100000.0, max_position_embeddings=8192, pad_token_id=2, tie_word_embeddings=False),
-    vision_config=dict(hidden_size=768, intermediate_size=3072, num_hidden_layers=12, num_attention_heads=12,
-                       image_size=512, patch_size=16),
-    scale_factor=4, image_token_id=49190, tie_word_embeddings=False)
-TINY_VOCAB = 1024  # fixed, so every tiny tokenizer (any extra corpus) fits the same embedding table
-TINY_VLM = dict(  # trains on a 2-core CPU; 16 image tokens per 128 px camera (8x8 patches, pixel shuffle 2)
-    text_config=dict(model_type="llama", hidden_size=128, intermediate_size=384, num_hidden_layers=4,
-                     num_attention_heads=4, num_key_value_heads=2, head_dim=32, vocab_size=TINY_VOCAB,
-                     rms_norm_eps=1e-5, rope_theta=10000.0, max_position_embeddings=1024, pad_token_id=0,
-                     tie_word_embeddings=False),
-    vision_config=dict(hidden_size=128, intermediate_size=512, num_hidden_layers=2, num_attention_heads=4,
-                       image_size=128, patch_size=16),
-    scale_factor=2, image_token_id=3, tie_word_embeddings=False)
-# Named tiny geometries (`--vlm NAME`; checkpoints carry their own, so loading needs no name). Measured with CSD on
-# the 1,200-episode recording (EXPERIMENTS.md, "More image tokens move CSD further"): 64 tokens beat 16 (54-57 % vs 48 %).
-WIDE_TEXT = {**TINY_VLM["text_config"], "hidden_size": 256, "intermediate_size": 768, "num_attention_heads": 8,
-             "num_key_value_heads": 4}
-TINY_GEOMETRIES = {
-    "tiny": TINY_VLM,
-    "tiny64": {**TINY_VLM, "scale_factor": 1},  # 64 tokens: the same 8x8 patches, no pixel shuffle
-    "tiny64p8": {**TINY_VLM, "vision_config": {**TINY_VLM["vision_config"], "patch_size": 8}},  # 16x16 patches, shuffle 2
-    "tiny64w": {**TINY_VLM, "scale_factor": 1, "text_config": WIDE_TEXT},  # tiny64 with the text model twice as wide
-    "tiny64p8w": {**TINY_VLM, "vision_config": {**TINY_VLM["vision_config"], "patch_size": 8},
-                  "text_config": WIDE_TEXT},  # tiny64p8's 8 px patches with tiny64w's wide text model
-    "tiny64ww": {**TINY_VLM, "scale_factor": 1, "text_config": WIDE_TEXT,  # tiny64w with the vision tower as wide
-                 "vision_config": {**TINY_VLM["vision_config"], "hidden_size": 256, "intermediate_size": 1024}},
-}
-SPECIAL_TOKENS = ["<pad>", "<|im_start|>", "<end_of_utterance>", "<image>", "<fake_token_around_image>",
-                  "<global-img>"]  # ids 0..5 in every tiny tokenizer; <image> = 3 = TINY_VLM image_token_id
-CHAT_TEMPLATE = (  # SmolVLM's turn format: "<|im_start|>User:<image>text<end_of_utterance>\nAssistant: label"
-    "{% for m in messages %}{% if loop.first %}<|im_start|>{% endif %}{{ m['role'] | capitalize }}:"
-    "{% if m['content'] is string %} {{ m['content'] }}{% else %}"
-    "{% if m['content'][0]['type'] == 'text' %} {% endif %}{% for c in m['content'] %}"
-    "{% if c['type'] == 'image' %}<image>{% elif c['type'] == 'text' %}{{ c['text'] }}{% endif %}"
-    "{% endfor %}{% endif %}<end_of_utterance>\n{% endfor %}{% if add_generation_prompt %}Assistant:{% endif %}")
-
+from backbone import PAPER_VLM, load_processor, load_vlm
 
 # ----------------------------------------------------------------------------------------------- config
 @dataclass
@@ -183,7 +135,7 @@ class XSVLAConfig:
         return cls(**d)
 
 
-# ----------------------------------------------------------------------------------------------- backbone
+# ----------------------------------------------------------------------------------------------- flags and precision
 def flag_bool(s: str) -> bool:
     """The one true/false parser for every script's bool flags (with nargs="?", const=True a bare flag is true)."""
     if s.lower() in ("1", "true", "yes", "y"):
@@ -212,96 +164,7 @@ def use_bf16(dtype: str, device: torch.device, paper_scale: bool) -> bool:
     return paper_scale and cpu_bf16_matmul()
 
 
-def tiny_corpus(extra_corpus=()) -> list[str]:
-    """Fixed training text of the tiny tokenizer: tabletop instructions, the 3x3 labels, chat words, extras."""
-    colours = ["red", "green", "blue", "yellow", "orange", "purple", "white", "black"]
-    shapes = ["cube", "block", "cylinder", "ball", "box", "object"]
-    places = ["plate", "bowl", "basket", "tray", "table", "landmark"]
-    rel = ["left of", "right of", "in front of", "behind", "next to", "near"]
-    lines = [f"{v} the {c} {s}" for v in ("pick up", "put", "push", "stack", "place", "move", "grasp", "lift")
-             for c in colours for s in shapes]
-    lines += [f"put the {c} {s} {p} the {q}" for c in colours for s in shapes[:3] for p in ("on", "in") for q in places]
-    lines += [f"pick up the {s} {r} the {q} and place it on the {p}" for s in shapes for r in rel for q in places
-              for p in places[:2]]
-    lines += [f"{a} {b}" for a in ("top", "middle", "bottom") for b in ("left", "center", "right")] + ["center"]
-    lines += ["User: Assistant: the robot needs to, then, first, second, and, it, them, other, on top of"]
-    return lines + [str(x) for x in extra_corpus]
-
-
-def build_tiny_tokenizer(extra_corpus=()) -> PreTrainedTokenizerFast:
-    """Byte-level BPE trained on `tiny_corpus` (deterministic), SmolVLM's special tokens, padded to TINY_VOCAB."""
-    from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
-    tok = Tokenizer(models.BPE())
-    tok.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
-    tok.decoder = decoders.ByteLevel()
-    trainer = trainers.BpeTrainer(vocab_size=TINY_VOCAB, min_frequency=1, special_tokens=SPECIAL_TOKENS,
-                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), show_progress=False)
-    tok.train_from_iterator(tiny_corpus(extra_corpus), trainer=trainer)
-    tok.add_special_tokens([f"<unused_{i}>" for i in range(TINY_VOCAB - tok.get_vocab_size())])
-    return PreTrainedTokenizerFast(
-        tokenizer_object=tok, pad_token="<pad>", bos_token="<|im_start|>", eos_token="<end_of_utterance>",
-        extra_special_tokens={"image_token": "<image>", "fake_image_token": "<fake_token_around_image>",
-                              "global_image_token": "<global-img>", "end_of_utterance_token": "<end_of_utterance>"},
-        chat_template=CHAT_TEMPLATE)
-
-
-def build_processor(tokenizer, image_size: int, image_seq_len: int) -> SmolVLMProcessor:
-    image_processor = SmolVLMImageProcessorPil(do_image_splitting=False, size={"longest_edge": image_size},
-                                               max_image_size={"longest_edge": image_size})
-    return SmolVLMProcessor(image_processor=image_processor, tokenizer=tokenizer,
-                            video_processor=SmolVLMVideoProcessor(), image_seq_len=image_seq_len)
-
-
-def load_processor(path) -> SmolVLMProcessor:
-    """SmolVLMProcessor from a folder or hub id written by `save_pretrained`, without torchvision (AutoProcessor
-    needs it for the video processor): tokenizer + PIL image processor + image_seq_len, reassembled."""
-    if not Path(path).is_dir():
-        from huggingface_hub import snapshot_download
-        path = snapshot_download(str(path), allow_patterns=["*.json", "*.jinja", "*.txt"])
-    config_file = Path(path) / "processor_config.json"
-    if not config_file.exists():
-        raise FileNotFoundError(f"{path}: no processor_config.json (expected a SmolVLMProcessor save_pretrained)")
-    seq_len = json.loads(config_file.read_text()).get("image_seq_len", 64)
-    image_processor = SmolVLMImageProcessorPil.from_pretrained(path)
-    return SmolVLMProcessor(image_processor=image_processor, tokenizer=AutoTokenizer.from_pretrained(path),
-                            video_processor=SmolVLMVideoProcessor(), image_seq_len=seq_len)
-
-
-def image_seq_len(config: SmolVLMConfig) -> int:
-    v = config.vision_config
-    return (v.image_size // v.patch_size) ** 2 // config.scale_factor ** 2
-
-
-def load_vlm(name_or_path: str, image_size: int | None = None, extra_corpus=(), pretrained: bool = True):
-    """-> (SmolVLMForConditionalGeneration with LM head, SmolVLMProcessor or None).
-
-    "tiny" (or another TINY_GEOMETRIES name): random init + the locally trained tokenizer (no network). A hub id /
-    folder: from_pretrained, or with pretrained=False the embedded SmolVLM2-256M geometry, random, no processor."""
-    tiny = name_or_path in TINY_GEOMETRIES
-    if tiny or not pretrained:
-        geometry = TINY_GEOMETRIES[name_or_path] if tiny else SMOLVLM2_256M
-        if not tiny and name_or_path != PAPER_VLM:
-            raise ValueError(f"pretrained=False builds only {', '.join(TINY_GEOMETRIES)} or {PAPER_VLM!r}, "
-                             f"not {name_or_path!r}")
-        config = SmolVLMConfig(**json.loads(json.dumps(geometry)))
-        if image_size is not None:
-            config.vision_config.image_size = image_size
-        vlm = SmolVLMForConditionalGeneration(config)
-        processor = None
-        if tiny:
-            tokenizer = build_tiny_tokenizer(extra_corpus)
-            assert tokenizer.convert_tokens_to_ids("<image>") == config.image_token_id
-            processor = build_processor(tokenizer, config.vision_config.image_size, image_seq_len(config))
-            vlm.generation_config.eos_token_id = tokenizer.eos_token_id
-            vlm.generation_config.pad_token_id = tokenizer.pad_token_id
-        return vlm, processor
-    vlm = SmolVLMForConditionalGeneration.from_pretrained(name_or_path, dtype=torch.float32)  # hub weights are bf16
-    if image_size is not None and image_size != vlm.config.vision_config.image_size:
-        raise ValueError(f"{name_or_path} was trained at image_size {vlm.config.vision_config.image_size}, "
-                         f"got image_size={image_size}")
-    return vlm, load_processor(name_or_path)
-
-
+# ----------------------------------------------------------------------------------------------- backbone
 def truncate_text_layers(vlm, n: int):
     """Keep the first n text layers (App. A.1: 16 for SmolVLM2); asserts the result and reports the count."""
     text = vlm.model.text_model if hasattr(vlm, "lm_head") else vlm.text_model

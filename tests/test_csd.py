@@ -48,8 +48,8 @@ def tiny_ds(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def student():
-    import model
-    return model.load_vlm("tiny", extra_corpus=[csd.TRAIN_PROMPT])
+    import backbone
+    return backbone.load_vlm("tiny", extra_corpus=[csd.TRAIN_PROMPT])
 
 
 # ----------------------------------------------------------------------------- labels
@@ -309,8 +309,8 @@ def test_two_steps_then_resume_matches_four_straight(tiny_ds, trained, tmp_path)
     ckpt = trained
     assert (ckpt / "config.json").exists() and (ckpt / "model.safetensors").exists()
     assert json.loads((ckpt / "csd_config.json").read_text())["step"] == 4
-    import model
-    vlm, proc = model.load_vlm(str(ckpt))  # Hugging Face layout: loads back with from_pretrained
+    import backbone
+    vlm, proc = backbone.load_vlm(str(ckpt))  # Hugging Face layout: loads back with from_pretrained
     assert proc.tokenizer("center")["input_ids"]
     with pytest.raises(SystemExit):
         csd.main(_flags(tiny_ds, tmp_path / "none.ckpt", 2, "--resume", "true"))

@@ -12,6 +12,7 @@ import torch
 
 import data
 import lfm
+import backbone
 import model
 from synthetic import write_random_dataset
 
@@ -198,7 +199,7 @@ def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(dataset, tmp_p
 
 def test_init_from_csd_checkpoint_prints_the_transfer_report(dataset, tmp_path, capsys):
     csd = tmp_path / "csd.ckpt"
-    vlm, processor = model.load_vlm("tiny")
+    vlm, processor = backbone.load_vlm("tiny")
     vlm.save_pretrained(csd)
     processor.save_pretrained(csd)
     run(dataset, tmp_path / "b.ckpt", "--init", str(csd), "--steps", "1")

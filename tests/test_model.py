@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+import backbone
 import model as M
 
 TINY_TOKENIZER_SHA256 = "57ad23fe3126d2076ff222632e9eb99737ec1c2cc8aedae5b375643d7437b559"  # tokenizers 0.23.3
@@ -84,7 +85,7 @@ def test_cached_prefix_equals_recomputed_prefix(policy):
 
 # --- truncation, freezing, gradients ---------------------------------------------------------------------------
 def test_truncation_keeps_exactly_n_layers():
-    vlm, _ = M.load_vlm("tiny", 64)
+    vlm, _ = backbone.load_vlm("tiny", 64)
     M.truncate_text_layers(vlm, 3)
     assert len(vlm.model.text_model.layers) == 3 and vlm.config.text_config.num_hidden_layers == 3
     with pytest.raises(ValueError, match="num_vlm_layers=5"):
@@ -135,14 +136,14 @@ def test_named_tiny_geometries_set_the_image_tokens(tmp_path):
     for name, n, width, vwidth, depth in (("tiny", 16, 128, 128, 2), ("tiny64", 64, 128, 128, 2),
                                           ("tiny64p8", 64, 128, 128, 2), ("tiny64w", 64, 256, 128, 2),
                                           ("tiny64p8w", 64, 256, 128, 2), ("tiny64ww", 64, 256, 256, 2)):
-        vlm, proc = M.load_vlm(name)
-        assert M.image_seq_len(vlm.config) == n == proc.image_seq_len  # tokens per 128 px camera
+        vlm, proc = backbone.load_vlm(name)
+        assert backbone.image_seq_len(vlm.config) == n == proc.image_seq_len  # tokens per 128 px camera
         assert vlm.config.text_config.hidden_size == width  # text model width
         assert vlm.config.vision_config.hidden_size == vwidth  # vision tower width
         assert len(vlm.model.vision_model.encoder.layers) == depth  # vision tower layers
     torch.manual_seed(0)
     p = M.XSVLA(M.XSVLAConfig.preset("tiny", vlm="tiny64", **SMALL)).eval()  # 64 px: 4x4 patches, no shuffle
-    assert p.vlm_config.scale_factor == 1 and M.image_seq_len(p.vlm_config) == 16
+    assert p.vlm_config.scale_factor == 1 and backbone.image_seq_len(p.vlm_config) == 16
     p.save_pretrained(tmp_path / "ckpt")
     loaded = M.XSVLA.from_pretrained(tmp_path / "ckpt").eval()  # rebuilt from config.json: the geometry travels
     batch, noise = make_batch(p), torch.randn(2, p.cfg.chunk_size, p.cfg.action_dim)
@@ -151,11 +152,11 @@ def test_named_tiny_geometries_set_the_image_tokens(tmp_path):
 
 
 def test_tiny_tokenizer_is_reproduced_exactly():
-    a, b = M.build_tiny_tokenizer(["Return only the label"]), M.build_tiny_tokenizer(["Return only the label"])
-    assert a.backend_tokenizer.to_str() == b.backend_tokenizer.to_str() and len(a) == M.TINY_VOCAB
-    base = M.build_tiny_tokenizer().backend_tokenizer.to_str().encode()  # pinned: same bytes in every process
+    a, b = backbone.build_tiny_tokenizer(["Return only the label"]), backbone.build_tiny_tokenizer(["Return only the label"])
+    assert a.backend_tokenizer.to_str() == b.backend_tokenizer.to_str() and len(a) == backbone.TINY_VOCAB
+    base = backbone.build_tiny_tokenizer().backend_tokenizer.to_str().encode()  # pinned: same bytes in every process
     assert hashlib.sha256(base).hexdigest() == TINY_TOKENIZER_SHA256
-    _, proc = M.load_vlm("tiny", 64)
+    _, proc = backbone.load_vlm("tiny", 64)
     text = proc.tokenizer.apply_chat_template([{"role": "user", "content": [{"type": "image"}, {"type": "text",
                                                "text": "pick up the cube"}]}], add_generation_prompt=True,
                                               tokenize=False)
@@ -165,7 +166,7 @@ def test_tiny_tokenizer_is_reproduced_exactly():
 
 def test_load_csd_backbone_copies_reports_and_refuses(tmp_path):
     torch.manual_seed(1)
-    csd, proc = M.load_vlm("tiny", 64, extra_corpus=["Identify the physical object"])
+    csd, proc = backbone.load_vlm("tiny", 64, extra_corpus=["Identify the physical object"])
     csd.save_pretrained(tmp_path / "csd")
     proc.save_pretrained(tmp_path / "csd")
     p = M.XSVLA(M.XSVLAConfig.preset("tiny", num_vlm_layers=2, **SMALL))
@@ -179,7 +180,7 @@ def test_load_csd_backbone_copies_reports_and_refuses(tmp_path):
     assert "beyond num_vlm_layers=2" in reasons["model.text_model.layers.3.mlp.up_proj.weight"]
     assert any(n.startswith("expert.") for n in report["policy_only"])
     assert p.processor.tokenizer.backend_tokenizer.to_str() == proc.tokenizer.backend_tokenizer.to_str()
-    other, other_proc = M.load_vlm("tiny", 32)  # 2x2 patches: the position table does not fit
+    other, other_proc = backbone.load_vlm("tiny", 32)  # 2x2 patches: the position table does not fit
     other.save_pretrained(tmp_path / "bad")
     other_proc.save_pretrained(tmp_path / "bad")
     with pytest.raises(ValueError, match=r"position_embedding.weight has shape \(4, 128\).*expects \(16, 128\)"):
@@ -199,7 +200,7 @@ def test_check_stats_ignores_count_and_refuses_wrong_dims():
 
 
 def test_paper_preset_builds_from_config_without_download():
-    vlm, processor = M.load_vlm(M.PAPER_VLM, pretrained=False)
+    vlm, processor = backbone.load_vlm(backbone.PAPER_VLM, pretrained=False)
     assert processor is None
     assert round(sum(q.numel() for q in vlm.parameters()) / 1e6, 1) == 256.5
     p = M.XSVLA(M.XSVLAConfig.preset("paper", pretrained=False), vlm)
