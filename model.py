@@ -70,7 +70,7 @@ from backbone import PAPER_VLM, load_processor, load_vlm
 # ----------------------------------------------------------------------------------------------- config
 @dataclass
 class XSVLAConfig:
-    vlm: str = "tiny"                 # "tiny" (TINY_GEOMETRIES: also tiny64...), a hub id, or a folder (csd.ckpt/)
+    vlm: str = "tiny"                 # "tiny" (backbone.TINY_GEOMETRIES: tiny64...), a hub id, or a folder (csd.ckpt/)
     pretrained: bool = True           # False: random weights from the embedded geometry (no download; tests, bench)
     num_vlm_layers: int = 4           # retained text layers (App. A.1: 16 for the paper's SmolVLM2)
     chunk_size: int = 16              # k, actions per chunk [silent; SmolVLA 50; tiny 16 from the DESIGN probe]

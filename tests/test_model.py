@@ -1,4 +1,5 @@
-"""model.py: flow convention, KL, cached sampling, truncation/freezing/gradients, save/load, CSD transfer, presets."""
+"""model.py: flow convention, KL, cached sampling, truncation/freezing/gradients, save/load, CSD transfer, presets;
+backbone.py: the tiny geometries, the tokenizer's reproducibility, the paper config."""
 import hashlib
 import json
 
