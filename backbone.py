@@ -26,7 +26,7 @@ if not hasattr(processing_utils.transformers_module, "VideoProcessorMixin"):
     processing_utils.transformers_module.VideoProcessorMixin = VideoProcessorMixin
 
 PAPER_VLM = "HuggingFaceTB/SmolVLM2-256M-Video-Instruct"
-SMOLVLM2_256M = dict(  # the hub config's geometry (DESIGN.md), so `pretrained=False` builds it with no download
+SMOLVLM2_256M = dict(  # the hub config.json's geometry, so `pretrained=False` builds it with no download
     text_config=dict(model_type="llama", hidden_size=576, intermediate_size=1536, num_hidden_layers=30,
                      num_attention_heads=9, num_key_value_heads=3, head_dim=64, vocab_size=49280, rms_norm_eps=1e-5,
                      rope_theta=100000.0, max_position_embeddings=8192, pad_token_id=2, tie_word_embeddings=False),

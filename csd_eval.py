@@ -1,4 +1,4 @@
-"""CSD diagnostics, App. B of the paper (SPEC.md "CSD evaluation"): a stage-1 checkpoint on held-out episodes.
+"""CSD diagnostics, App. B of the paper ("Evaluation of Coarse-Grained Spatial Distillation"): a stage-1 checkpoint on held-out episodes.
 
 Two manifests of held-out frames (natural: 500 frames, default_rng(42); balanced: 100 per class with >= 100
 frames, default_rng(43)), saved to `--eval_out` and reused when they exist there, so every model is scored on

@@ -1,5 +1,5 @@
 """The embedded suite's scripted demonstrator: three operator styles following waypoint tables (tabletop.py's
-module docstring, "Expert", has the design; DESIGN.md "The embedded tabletop suite").
+module docstring, "Expert", has the design; the project's design notes, "The embedded tabletop suite").
 
 It reads privileged simulator state (object poses), so it is the demonstrator and the upper anchor, never a
 policy under test. record.py records it into the LeRobot dataset; sim_eval.py runs it as `--policy expert`.

@@ -68,7 +68,7 @@ import data
 import model
 
 # ----------------------------------------------------------------------------- config
-PAPER_STEPS, PAPER_KL_WARMUP = 160_000, 10_000  # App. A.2 (SPEC.md stage-2 table)
+PAPER_STEPS, PAPER_KL_WARMUP = 160_000, 10_000  # App. A.2
 
 PRESETS = {  # training defaults per model preset; a flag overrides any of them
     # tiny: sized for <= 45 min on a 2-core CPU (README: measured samples/s); kl_weight from the z = 0 diagnostic

@@ -1,6 +1,6 @@
 """XS-VLA policy: truncated SmolVLM backbone, CVAE latent intent, latent flow-matching action expert.
 
-Implements the paper's Method §Stage 2 and App. A.1 "Transfer" / App. A.2 (values in ../shared/SPEC.md):
+Implements the paper's Method §Stage 2 and App. A.1 "Transfer" / App. A.2 (each value with its section below):
   backbone   SmolVLMForConditionalGeneration (transformers; loaded by backbone.py from a hub id, a folder or a
              tiny geometry), text model cut to its first `num_vlm_layers` layers (`truncate_text_layers`), LM head
              discarded; `load_csd_backbone` copies a stage-1 checkpoint.

@@ -67,7 +67,7 @@ SUFFIX = {"spatial": "Spatial", "object": "Object", "goal": "Goal", "long": "Lon
 FAILURES = ("wrong_object", "nothing_grasped", "dropped", "other")
 # Paper, LIBERO, success % and steps/episode. Per suite: Table 1 "Main results on LIBERO" (tab:main_results; the
 # vanilla row is Vanilla SmolVLA (0.25B)). Avg. and steps: Table 2 "Ablation study on LIBERO" (tab:ablation_libero),
-# which gives no per-suite split for the middle three rows and no steps for vanilla ("-"). Also SPEC.md "Benchmark".
+# which gives no per-suite split for the middle three rows and no steps for vanilla ("-").
 PAPER_LIBERO = {  # variant: (paper's name, Spatial, Object, Goal, Long, Avg, steps / episode); None = not reported
     "vanilla": ("Vanilla SmolVLA-0.25B", 87.0, 93.0, 88.0, 63.0, 82.8, None),
     "lfm_only": ("XS-VLA w/ LFM only", None, None, None, None, 87.4, 174.51),

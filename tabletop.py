@@ -1,19 +1,20 @@
 """Embedded MuJoCo tabletop benchmark: 4 LIBERO-shaped suites x 10 tasks, scripted multi-operator expert.
 
 The paper evaluates on LIBERO (Spatial / Object / Goal / Long); it ships no simulator. This file is the small
-stand-in that ships with the code (DESIGN.md "The embedded tabletop suite"): LIBERO's interface (7-D delta action,
+stand-in that ships with the code (the project's design notes, "The embedded tabletop suite"): LIBERO's interface (7-D delta action,
 8-D state, agentview + wrist RGB, 20 Hz, instruction, info["success"]) and four axes, plus per frame the agentview
-image-plane center of the object to manipulate next (the CSD teacher target, SPEC.md Stage 1, x, y in [0, 1000]).
+image-plane center of the object to manipulate next (the CSD teacher target, Method §Stage 1, x, y in [0, 1000]).
 
 Choices (the paper is silent):
 - Tasks as data (tabletop_tasks.py); scene in code (one MJCF string per task, no assets). Gripper = slide joints
   x, y, z + yaw hinge + two slide fingers, all position actuators; grasping is friction only (cone="elliptic",
-  impratio=10, DESIGN.md probe).
+  impratio=10, from a feasibility probe of grasping on this stack).
 - Action [dx, dy, dz, droll, dpitch, dyaw, gripper] in [-1, 1]: the eef position target is the current eef plus
   ACTION_SCALE_M * (dx, dy, dz), yaw likewise with ACTION_SCALE_YAW; droll and dpitch are accepted and IGNORED (the
   gripper only yaws); gripper +1 closes, -1 opens (LIBERO's sign), values between command a proportional opening.
 - State (8,) = eef xyz, eef axis-angle (the gripper only yaws, so (0, 0, yaw)), the two finger openings.
-- Look chosen for a from-scratch ViT at 128 px / patch 16 (DESIGN.md "Known risk"): untextured grey table, white
+- Look chosen for a from-scratch ViT at 128 px / patch 16 (a pre-project probe: a tiny random-init SmolVLM learned 3x3 localisation of plain shapes, not of
+  textured scenes with objects smaller than a patch): untextured grey table, white
   plate, brown basket, six saturated colours, 9 cm objects (top faces 20-23 px wide in the 128 px agentview), a camera
   65 degrees above the table framing the workspace (which spans image y 140-890), no shadows, no multisampling.
 - Success (LIBERO-like, the episode terminates on it): "on"/"in" = object resting on the plate / inside the basket
