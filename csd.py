@@ -1,6 +1,6 @@
 """Stage 1 of XS-VLA: Coarse-Grained Spatial Distillation (CSD) — teachers, labels, student, diagnostics.
 
-Implements Method §Stage 1, App. A.1 and App. B of the paper (the values as the paper states them, each with its section below):
+Implements Method §Stage 1, App. A.1 and App. B of the paper (its values as it states them):
 1. a teacher gives the image-plane center (x, y) in [0, 1000] and a confidence c of the object to manipulate
    next; annotations with c >= 0.5 are kept;
 2. the center is quantised to the 3x3 vocabulary: r = min(floor(3y/1001), 2), q = min(floor(3x/1001), 2);
@@ -21,8 +21,8 @@ with humans 72 % of the time); a hub id or folder runs Qwen3-VL.
 Presets: `--preset auto` (default) is `tiny` for `--vlm tiny` and `paper` otherwise. `paper` is App. A.1
 exactly (AdamW 1e-4 / 1e-2, batch 4, grad norm 10, 10,000 steps, checkpoint every 2,000, vision frozen,
 constant lr). `tiny` changes the budget for a CPU and says so at start: fewer steps, a bigger batch, lr 3e-4
-with 100 warmup steps and cosine decay (a pre-project probe: lr 1e-3 without warmup collapsed the tiny student to the label prior); the vision tower is trained,
-not frozen, because a random-init tower has nothing to preserve; and half of the training samples carry App.
+with 100 warmup steps and cosine decay (in a pre-project probe lr 1e-3 without warmup collapsed a tiny student to
+the label prior); the vision tower is trained, not frozen, because a random-init tower has nothing to preserve; and half of the training samples carry App.
 B's eval prompt instead of the training prompt (`--eval_prompt_frac 0.5`), because a student with no language
 pretraining does not carry a label from one prompt to another (measured: 81 % on training frames with the
 training prompt, 48 % with the eval prompt). `tiny_1h` is the same with 12,000 steps. Both score the learning

@@ -1,4 +1,5 @@
-"""CSD diagnostics, App. B of the paper ("Evaluation of Coarse-Grained Spatial Distillation"): a stage-1 checkpoint on held-out episodes.
+"""CSD diagnostics: a stage-1 checkpoint on held-out episodes, as App. B of the paper ("Evaluation of
+Coarse-Grained Spatial Distillation") scores it.
 
 Two manifests of held-out frames (natural: 500 frames, default_rng(42); balanced: 100 per class with >= 100
 frames, default_rng(43)), saved to `--eval_out` and reused when they exist there, so every model is scored on

@@ -13,10 +13,11 @@ Choices (the paper is silent):
   ACTION_SCALE_M * (dx, dy, dz), yaw likewise with ACTION_SCALE_YAW; droll and dpitch are accepted and IGNORED (the
   gripper only yaws); gripper +1 closes, -1 opens (LIBERO's sign), values between command a proportional opening.
 - State (8,) = eef xyz, eef axis-angle (the gripper only yaws, so (0, 0, yaw)), the two finger openings.
-- Look chosen for a from-scratch ViT at 128 px / patch 16 (a pre-project probe: a tiny random-init SmolVLM learned 3x3 localisation of plain shapes, not of
-  textured scenes with objects smaller than a patch): untextured grey table, white
-  plate, brown basket, six saturated colours, 9 cm objects (top faces 20-23 px wide in the 128 px agentview), a camera
-  65 degrees above the table framing the workspace (which spans image y 140-890), no shadows, no multisampling.
+- Look chosen for a from-scratch ViT at 128 px / patch 16 (a pre-project probe: a tiny random-init SmolVLM learned
+  3x3 localisation of plain shapes, not of textured scenes with objects smaller than a patch): untextured grey
+  table, white plate, brown basket, six saturated colours, 9 cm objects (top faces 20-23 px wide in the 128 px
+  agentview), a camera 65 degrees above the table framing the workspace (which spans image y 140-890), no shadows,
+  no multisampling.
 - Success (LIBERO-like, the episode terminates on it): "on"/"in" = object resting on the plate / inside the basket
   and not touched by a finger; "stack" = on top of the other cube; "push" = moved 10 cm towards the camera;
   "lift" = held 8 cm up. Long tasks advance `subtask` when the current predicate holds; success needs all at once.
