@@ -18,18 +18,18 @@ simulator's recorded annotation.target_center / target_visible (ground truth sta
 `--teacher_noise p` replaces a fraction p of labels with a wrong one, as a real teacher errs: the paper's agreed
 with humans 72 % of the time); a hub id or folder runs Qwen3-VL.
 
-Presets: `--preset auto` (default) is `tiny` for `--vlm tiny` and `paper` otherwise. `paper` is App. A.1
-exactly (AdamW 1e-4 / 1e-2, batch 4, grad norm 10, 10,000 steps, checkpoint every 2,000, vision frozen,
-constant lr). `tiny` changes the budget for a CPU and says so at start: fewer steps, a bigger batch, lr 3e-4
-with 100 warmup steps and cosine decay (in a pre-project probe lr 1e-3 without warmup collapsed a tiny student to
-the label prior); the vision tower is trained, not frozen, because a random-init tower has nothing to preserve; and half of the training samples carry App.
-B's eval prompt instead of the training prompt (`--eval_prompt_frac 0.5`), because a student with no language
-pretraining does not carry a label from one prompt to another (measured: 81 % on training frames with the
-training prompt, 48 % with the eval prompt). `tiny_1h` is the same with 12,000 steps. Both score the learning
-curve every 500 steps (`paper`: every 2,000, with each checkpoint) on 128 + 128 frames, not 200 + 200: measured
-on 2 shared CPU cores (csd.ckpt, one thread), 200 + 200 took 8 s, 3.5-4 % of a 500-step interval; 128 + 128 ~4 s.
-Training runs under bf16 autocast on CUDA and for `paper` on a CPU with bf16 matmuls (AMX), in fp32 for the tiny presets on CPU (`--dtype`;
-the rule is model.use_bf16, shared with lfm.py); evaluation and the curve run in fp32.
+Presets: `--preset auto` (default) is `tiny` for `--vlm tiny` and `paper` otherwise. `paper` is App. A.1 exactly
+(AdamW 1e-4 / 1e-2, batch 4, grad norm 10, 10,000 steps, checkpoint every 2,000, vision frozen, constant lr). `tiny`
+changes the budget for a CPU and says so at start: fewer steps, a bigger batch, lr 3e-4 with 100 warmup steps and
+cosine decay (in a pre-project probe lr 1e-3 without warmup collapsed a tiny student to the label prior); the vision
+tower is trained, not frozen, because a random-init tower has nothing to preserve; and half of the training samples
+carry App. B's eval prompt instead of the training prompt (`--eval_prompt_frac 0.5`), because a student with no
+language pretraining does not carry a label from one prompt to another (measured: 81 % on training frames with the
+training prompt, 48 % with the eval prompt). `tiny_1h` is the same with 12,000 steps. Both score the learning curve
+every 500 steps (`paper`: every 2,000, with each checkpoint) on 128 + 128 frames, not 200 + 200: measured on 2
+shared CPU cores (csd.ckpt, one thread), 200 + 200 took 8 s, 3.5-4 % of a 500-step interval; 128 + 128 ~4 s.
+Training runs under bf16 autocast on CUDA and for `paper` on a CPU with bf16 matmuls (AMX), in fp32 for the tiny
+presets on CPU (`--dtype`; the rule is model.use_bf16, shared with lfm.py); evaluation and the curve run in fp32.
 
 Choices where the paper is silent (the teacher's are in teacher.py): the teacher labels only the frames CSD
 uses (training frames at the stride, every held-out frame); the training prompt is "The robot needs to <instruction>. " + the paper's
