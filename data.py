@@ -582,6 +582,21 @@ def photometric_jitter(img, rng: np.random.Generator):
     return pil if isinstance(img, Image.Image) else np.asarray(pil)
 
 
+def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
+    """Each image moved by a random whole-pixel offset in [-pad, pad] on each axis, edges repeated (stage 2, opt-in).
+
+    images: (B, n_cam, C, S, S) float; every image of every camera draws its own offset from torch's global RNG
+    (lfm.py seeds it per step, so a resumed run draws the same). The paper is silent on stage-2 augmentation and
+    SmolVLA uses none (pad 0, the default, returns the input); this is DrQ's random shift (Kostrikov et al., 2020:
+    pad 4 px of 84, replicate, crop back), offered as a study of generalisation to new layouts."""
+    if pad <= 0:
+        return images
+    B, N, C, S, _ = images.shape
+    padded = torch.nn.functional.pad(images.reshape(B * N, C, S, S), (pad,) * 4, mode="replicate")
+    off = torch.randint(0, 2 * pad + 1, (B * N, 2)).tolist()
+    return torch.stack([x[:, y:y + S, x0:x0 + S] for x, (y, x0) in zip(padded, off)]).reshape(B, N, C, S, S)
+
+
 # ----------------------------------------------------------------------------- the embedded dataset
 def ensure_embedded_dataset(path: str | Path = DEFAULT_DATASET) -> Path:
     """The embedded tabletop dataset at path, recorded with the defaults (record.py) if it is missing."""

@@ -44,6 +44,8 @@ Choices where the paper is silent (named, with their source):
   resumed run repeats an uninterrupted one exactly on CPU (same thread count), and the order
   does not depend on the number of DataLoader workers.
 - `--batch_size` is per process; the effective batch is batch_size x world size.
+- no image augmentation by default (SmolVLA's; the paper names none for stage 2). `--random_shift N`
+  moves each training image by up to N px (data.random_shift, DrQ's), a study flag.
 """
 import argparse
 import contextlib
@@ -106,6 +108,7 @@ class TrainConfig:
     warmup_steps: int | None = None  # linear lr warmup; None = preset
     weight_decay: float | None = None  # AdamW weight decay; None = preset
     grad_clip: float = 10.0  # max global grad norm (SmolVLA)
+    random_shift: int = 0  # stage-2 image augmentation: random shift of up to N px per image (paper silent, SmolVLA 0)
     kl_weight: float | None = None  # lambda_KL after warmup; None = preset
     kl_warmup_steps: int | None = None  # lambda_KL linear warmup; None = preset (paper 10,000; tiny steps/16)
     eval_every: int | None = None  # held-out z / z = 0 diagnostic interval; None = preset
@@ -127,6 +130,8 @@ class TrainConfig:
             raise ValueError(f"--device {self.device!r}: expected auto, cpu or cuda")
         if self.dtype not in ("auto", "fp32", "bf16"):
             raise ValueError(f"--dtype {self.dtype!r}: expected auto, fp32 or bf16")
+        if self.random_shift < 0:
+            raise ValueError(f"--random_shift {self.random_shift}: expected a number of pixels >= 0")
         if not 0.0 <= self.holdout_frac < 1.0:
             raise ValueError(f"--holdout_frac {self.holdout_frac}: expected a value in [0, 1)")
 
@@ -479,6 +484,7 @@ class Trainer:
         for g in self.opt.param_groups:
             g["lr"] = lr
         torch.manual_seed(step_seed(cfg.seed, step, self.rank))
+        batch["images"] = data.random_shift(batch["images"], cfg.random_shift)
         with self.autocast():
             loss, m = self.net(batch, kl_weight=klw)
         vals = torch.stack([loss.detach().float(), m["flow_loss"].detach().float(),

@@ -287,3 +287,22 @@ def test_photometric_jitter_changes_colours_not_geometry():
         assert abs(ys.mean() - 19.5) < 0.5 and abs(xs.mean() - 47.5) < 0.5
         assert ys.min() >= 9 and ys.max() <= 30 and xs.min() >= 39 and xs.max() <= 56
 
+
+
+def test_random_shift_moves_each_image_within_pad_and_repeats_under_a_seed():
+    S, pad = 16, 3
+    imgs = torch.zeros(4, 2, 3, S, S)
+    imgs[..., 7, 7] = 1.0  # one bright pixel per image, 7 px from every edge (> pad: never clipped)
+    assert data.random_shift(imgs, 0) is imgs
+    torch.manual_seed(0)
+    out = data.random_shift(imgs, pad)
+    assert out.shape == imgs.shape
+    where = [torch.nonzero(o[0]).tolist() for o in out.reshape(8, 3, S, S)]
+    assert all(len(w) == 1 for w in where)  # moved, not smeared or lost
+    shifts = {(y - 7, x - 7) for ((y, x),) in where}
+    assert all(abs(dy) <= pad and abs(dx) <= pad for dy, dx in shifts) and len(shifts) > 1  # each draws its own
+    torch.manual_seed(0)
+    assert torch.equal(data.random_shift(imgs, pad), out)
+    edge = torch.arange(S, dtype=torch.float32).expand(1, 1, 3, S, S)  # a ramp along x: shifted, edges repeated
+    row = data.random_shift(edge, pad)[0, 0, 0, 0]
+    assert any(torch.equal(row, (torch.arange(S) + d).clamp(0, S - 1).float()) for d in range(-pad, pad + 1))

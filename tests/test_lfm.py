@@ -143,6 +143,14 @@ def test_no_latent_loss_is_the_flow_loss(dataset, tmp_path):
         assert m["kl"] == 0.0 and m["loss"] == m["flow_loss"]
 
 
+def test_random_shift_changes_the_training_images_and_repeats_under_a_seed(dataset, straight, tmp_path):
+    a, b = tmp_path / "a.ckpt", tmp_path / "b.ckpt"
+    for out in (a, b):
+        run(dataset, out, "--random_shift", "3", "--steps", "2")
+    first = [train_lines(o)[0]["loss"] for o in (a, b, straight)]
+    assert first[0] == first[1] != first[2]  # the same draws for a seed; not the unshifted run's loss
+
+
 def test_ctrl_c_saves_and_resume_gives_the_same_losses_as_a_straight_run(dataset, straight, tmp_path, monkeypatch):
     out = tmp_path / "resumed.ckpt"
     step = lfm.Trainer.train_step
