@@ -60,7 +60,6 @@ import math
 import os
 import re
 import shutil
-import signal
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -71,7 +70,9 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+import augment
 import data
+import launch
 from teacher import LABELS, LabelStore, OracleTeacher, flip_label, label_frames, load_qwen_teacher
 
 TRAIN_PROMPT = ("Identify the physical object that the instruction asks the robot to manipulate. "
@@ -255,8 +256,10 @@ def prepare_labels(cfg: CSDConfig, ds, device) -> tuple[LabelStore, list, list]:
 
 
 def sampling_weights(labels: list[str]) -> np.ndarray:
-    """Capped square-root inverse frequency per sample: w = min(sqrt(n_max / n_class), 10) (App. A.1)."""
-    return data.class_sampling_weights(labels)
+    """Capped square-root inverse frequency per sample: w = min(sqrt(n_max / n_class), 10) (App. A.1), float64 (N,)."""
+    _, inverse, counts = np.unique(np.asarray(labels, dtype=str), return_inverse=True, return_counts=True)
+    per_class = np.minimum(np.sqrt(counts.max() / counts), 10.0)
+    return per_class[inverse]
 
 
 def flip_instruction(text: str) -> str:
@@ -264,12 +267,12 @@ def flip_instruction(text: str) -> str:
     return re.sub(r"\b(left|right)\b", lambda m: {"left": "right", "right": "left"}[m.group(1)], text)
 
 
-def augment(img: np.ndarray, label: str, instruction: str, rng: np.random.Generator, flip_prob: float, jitter: bool):
+def augment_frame(img: np.ndarray, label: str, instruction: str, rng: np.random.Generator, flip_prob: float, jitter: bool):
     """Flip with p (label and instruction mirrored), then photometric jitter; no other geometric transform."""
     if rng.random() < flip_prob:
-        img, label, instruction = data.hflip(img), flip_label(label), flip_instruction(instruction)
+        img, label, instruction = augment.hflip(img), flip_label(label), flip_instruction(instruction)
     if jitter:
-        img = data.photometric_jitter(img, rng)
+        img = augment.photometric_jitter(img, rng)
     return img, label, instruction
 
 
@@ -374,29 +377,6 @@ def lr_at(step: int, cfg: CSDConfig) -> float:
     return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(t, 1.0))))
 
 
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("--device cuda: no CUDA device is available")
-    return torch.device(name)
-
-
-def setup_distributed(device_name: str) -> tuple[int, int, torch.device]:
-    """(rank, world_size, device); under torchrun, one process group (nccl on GPU, gloo on CPU)."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    device = resolve_device(device_name)
-    if world > 1:
-        import torch.distributed as dist
-        local = int(os.environ.get("LOCAL_RANK", "0"))
-        if device.type == "cuda":
-            torch.cuda.set_device(local)
-            device = torch.device("cuda", local)
-        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
-        return dist.get_rank(), world, device
-    return 0, 1, device
-
-
 def load_student(name: str, image_size: int, seed: int, corpus=()):
     """(vlm, processor) from backbone.load_vlm: "tiny" (seeded random init; its tokenizer also learns `corpus`, the
     prompts and instructions, so they cost fewer tokens), a hub id or a CSD checkpoint (its own tokenizer)."""
@@ -454,8 +434,8 @@ def train_batch(ds, items, weights, processor, cfg: CSDConfig, step: int, rank: 
     images, prompts, targets = [], [], []
     for j in pick:
         i, label = items[j]
-        img, label, instr = augment(ds.image(cfg.image_key, i), label, ds.tasks[int(tasks[i])], rng, cfg.flip_prob,
-                                    cfg.jitter)
+        img, label, instr = augment_frame(ds.image(cfg.image_key, i), label, ds.tasks[int(tasks[i])], rng,
+                                          cfg.flip_prob, cfg.jitter)
         images.append(img)
         mode = "paper" if rng.random() < cfg.eval_prompt_frac else "train"
         prompts.append(student_prompt(instr, "image_only" if cfg.image_only else mode))
@@ -550,12 +530,8 @@ def log_step(log_path: Path, step: int, loss, gnorm, lr: float, t0: float, c0: f
     return rec
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
 def train(cfg: CSDConfig) -> Path:
-    rank, world, device = setup_distributed(cfg.device)
+    rank, world, device = launch.init_distributed(cfg.device)
     if cfg.dataset == data.DEFAULT_DATASET and rank == 0:
         data.ensure_embedded_dataset(cfg.dataset)
     if world > 1:
@@ -582,39 +558,37 @@ def train(cfg: CSDConfig) -> Path:
     t0, c0, step, done = time.time(), time.process_time(), start, start
     bar = tqdm(range(start, cfg.steps), desc="csd", unit="step", disable=rank > 0, initial=start, total=cfg.steps)
     postfix = {}
-    previous = signal.signal(signal.SIGTERM, _interrupt)  # a scheduler's preemption saves like Ctrl-C
-    try:
-        for step in bar:
-            for grp in opt.param_groups:
-                grp["lr"] = lr_at(step, cfg)
-            batch = {k: v.to(device) for k, v in train_batch(ds, items, weights, processor, cfg, step, rank).items()}
-            torch.manual_seed(cfg.seed + step)  # dropout, if the student has any
-            opt.zero_grad(set_to_none=True)
-            loss = backward_step(net, batch, cfg.label_smoothing, amp, sync_last_only=world > 1)
-            gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            opt.step()
-            done = step + 1
-            if rank == 0 and (done % cfg.log_every == 0 or done == cfg.steps):
-                rec = log_step(log_path, done, loss, gnorm, opt.param_groups[0]["lr"], t0, c0)
-                postfix.update(loss=f"{rec['loss']:.4f}", gnorm=f"{rec['grad_norm']:.2f}", lr=f"{rec['lr']:.1e}")
-                bar.set_postfix(postfix)
-            smoke_over = cfg.smoke > 0 and time.time() - t0 > cfg.smoke
-            if curve and (done % cfg.eval_every == 0 or done == cfg.steps or smoke_over):
-                point = curve_point(vlm, processor, ds, curve, cfg, device, done, log_path)
-                postfix.update(heldout=f"{100 * point['heldout_micro']:.0f}%",
-                               train_acc=f"{100 * point['train_micro']:.0f}%")
-                bar.set_postfix(postfix)
-            if rank == 0 and (done % cfg.save_every == 0 or done == cfg.steps or smoke_over):
+    with launch.sigterm_as_interrupt():  # a scheduler's preemption saves like Ctrl-C
+        try:
+            for step in bar:
+                for grp in opt.param_groups:
+                    grp["lr"] = lr_at(step, cfg)
+                batch = {k: v.to(device) for k, v in train_batch(ds, items, weights, processor, cfg, step, rank).items()}
+                torch.manual_seed(cfg.seed + step)  # dropout, if the student has any
+                opt.zero_grad(set_to_none=True)
+                loss = backward_step(net, batch, cfg.label_smoothing, amp, sync_last_only=world > 1)
+                gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+                opt.step()
+                done = step + 1
+                if rank == 0 and (done % cfg.log_every == 0 or done == cfg.steps):
+                    rec = log_step(log_path, done, loss, gnorm, opt.param_groups[0]["lr"], t0, c0)
+                    postfix.update(loss=f"{rec['loss']:.4f}", gnorm=f"{rec['grad_norm']:.2f}", lr=f"{rec['lr']:.1e}")
+                    bar.set_postfix(postfix)
+                smoke_over = cfg.smoke > 0 and time.time() - t0 > cfg.smoke
+                if curve and (done % cfg.eval_every == 0 or done == cfg.steps or smoke_over):
+                    point = curve_point(vlm, processor, ds, curve, cfg, device, done, log_path)
+                    postfix.update(heldout=f"{100 * point['heldout_micro']:.0f}%",
+                                   train_acc=f"{100 * point['train_micro']:.0f}%")
+                    bar.set_postfix(postfix)
+                if rank == 0 and (done % cfg.save_every == 0 or done == cfg.steps or smoke_over):
+                    save_checkpoint(vlm, processor, out, cfg, done, opt, log_path)
+                if smoke_over:
+                    print(f"--smoke {cfg.smoke:g}: stopped after {done} steps")
+                    break
+        except KeyboardInterrupt:  # Ctrl-C / SIGTERM: keep every finished step, then stop
+            if rank == 0 and done > start:
                 save_checkpoint(vlm, processor, out, cfg, done, opt, log_path)
-            if smoke_over:
-                print(f"--smoke {cfg.smoke:g}: stopped after {done} steps")
-                break
-    except KeyboardInterrupt:  # Ctrl-C / SIGTERM: keep every finished step, then stop
-        if rank == 0 and done > start:
-            save_checkpoint(vlm, processor, out, cfg, done, opt, log_path)
-        raise SystemExit(f"csd: interrupted after step {done}; saved to {out} (continue with --resume)")
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+            raise SystemExit(f"csd: interrupted after step {done}; saved to {out} (continue with --resume)")
     if world > 1:
         torch.distributed.barrier()
     if rank == 0:

@@ -31,7 +31,8 @@ import torch
 from tqdm import tqdm
 
 import data
-from csd import (LABELS, CSDConfig, encode, load_student, parse_label, prepare_labels, resolve_device,
+import launch
+from csd import (LABELS, CSDConfig, encode, load_student, parse_label, prepare_labels,
                  student_prompt, tiny_corpus)
 from teacher import quantize
 
@@ -263,7 +264,7 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
         raise SystemExit(f"--eval {ckpt}: not a checkpoint folder (no config.json)")
     saved = json.loads((ckpt / "csd_config.json").read_text()) if (ckpt / "csd_config.json").exists() else {}
     cfg = dataclasses.replace(cfg, **{k: saved[k] for k in FROM_CHECKPOINT if k in saved and k not in (given or {})})
-    device = resolve_device(cfg.device)
+    device = launch.resolve_device(cfg.device)
     ds = data.LeRobotDataset(cfg.dataset, required_features=[cfg.image_key])
     store, _, held = prepare_labels(cfg, ds, device)
     if not held:

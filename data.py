@@ -1,11 +1,10 @@
-"""LeRobot datasets for XS-VLA: write, read, normalise, chunk, and the CSD data helpers (recording: record.py).
+"""LeRobot datasets for XS-VLA: write, read, normalise, chunk (recording: record.py).
 
 Implements the data side of the paper: the demonstrations both stages train on (Method
 §Stage 2, App. A.2: action chunks A_t = a_{t:t+k} with padded actions past an episode's end
-masked), and stage 1's data pipeline (Method §Stage 1, App. A.1): the episode split (paper:
-0-79 / 80-99), capped square-root inverse-frequency sampling weights
-w_s = min(sqrt(n_max / n_s), 10), horizontal flip and photometric jitter with no geometric
-augmentation. The teacher labels and their store are in teacher.py.
+masked) and stage 1's episode split (Method §Stage 1, App. A.1; paper: 0-79 / 80-99).
+Stage 1's sampling weights are in csd.py, the augmentations of both stages in augment.py,
+the teacher labels and their store in teacher.py.
 
 Format: LeRobot v3.0 written with pyarrow alone (lerobot does not install beside this
 stack): meta/info.json, meta/tasks.parquet (indexed by the task string, as pandas writes
@@ -17,8 +16,7 @@ MP4 videos (decoded with PyAV at from_timestamp + timestamp, as lerobot does), v
 
 Choices where the paper is silent: actions past an episode's end repeat the last action and
 are flagged in action_is_pad (SmolVLA/lerobot); normalisation is mean/std with std clamped at
-1e-3 (lerobot's MEAN_STD, which adds 1e-8); photometric jitter ranges are lerobot's
-ImageTransforms defaults; the held-out episodes are the last 20 % (recorded episodes cycle
+1e-3 (lerobot's MEAN_STD, which adds 1e-8); the held-out episodes are the last 20 % (recorded episodes cycle
 through the tasks, so every task is in both parts).
 
     python data.py inspect demos/tabletop          # also a hub id, e.g. HuggingFaceVLA/libero
@@ -35,7 +33,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import torch
-from PIL import Image, ImageEnhance
+from PIL import Image
 
 DEFAULT_DATASET = "demos/tabletop"  # relative to the current dir; the embedded dataset (gitignored)
 LIBERO_IMAGE_KEYS = ("observation.images.image", "observation.images.image2")  # agentview, wrist
@@ -543,58 +541,6 @@ class ChunkDataset(torch.utils.data.Dataset):
                 "task": self.ds.tasks[int(self.ds._task_index[i])],
                 "episode_index": int(self.ds.column("episode_index")[i]),
                 "frame_index": int(self.ds.column("frame_index")[i])}
-
-
-# ----------------------------------------------------------------------------- CSD helpers (stage 1)
-def class_sampling_weights(labels: list[str]) -> np.ndarray:
-    """Per-sample weight w_s = min(sqrt(n_max / n_class(s)), 10) (App. A.1), float64 (N,)."""
-    _, inverse, counts = np.unique(np.asarray(labels, dtype=str), return_inverse=True, return_counts=True)
-    per_class = np.minimum(np.sqrt(counts.max() / counts), 10.0)
-    return per_class[inverse]
-
-
-def hflip(img):
-    """Horizontal mirror: numpy (..., H, W, C) or torch (..., C, H, W)."""
-    if torch.is_tensor(img):
-        return img.flip(-1)
-    if isinstance(img, Image.Image):
-        return img.transpose(Image.Transpose.FLIP_LEFT_RIGHT)
-    return np.ascontiguousarray(np.asarray(img)[..., :, ::-1, :])
-
-
-JITTER = {"brightness": (0.8, 1.2), "contrast": (0.8, 1.2), "saturation": (0.5, 1.5),
-          "hue": (-0.05, 0.05), "sharpness": (0.5, 1.5)}  # lerobot ImageTransforms defaults
-
-
-def photometric_jitter(img, rng: np.random.Generator):
-    """Brightness, contrast, saturation, hue, sharpness in random amounts; never moves a pixel.
-
-    img: uint8 (H, W, 3) numpy or a PIL image; returns the same kind."""
-    pil = img if isinstance(img, Image.Image) else Image.fromarray(np.asarray(img, np.uint8))
-    f = {k: rng.uniform(*r) for k, r in JITTER.items()}
-    pil = ImageEnhance.Brightness(pil).enhance(f["brightness"])
-    pil = ImageEnhance.Contrast(pil).enhance(f["contrast"])
-    pil = ImageEnhance.Color(pil).enhance(f["saturation"])
-    h, s, v = pil.convert("HSV").split()
-    h = h.point(lambda p: (p + int(round(f["hue"] * 255))) % 256)
-    pil = Image.merge("HSV", (h, s, v)).convert("RGB")
-    pil = ImageEnhance.Sharpness(pil).enhance(f["sharpness"])
-    return pil if isinstance(img, Image.Image) else np.asarray(pil)
-
-
-def random_shift(images: torch.Tensor, pad: int) -> torch.Tensor:
-    """Each image moved by a random whole-pixel offset in [-pad, pad] on each axis, edges repeated (stage 2, opt-in).
-
-    images: (B, n_cam, C, S, S) float; every image of every camera draws its own offset from torch's global RNG
-    (lfm.py seeds it per step, so a resumed run draws the same). The paper is silent on stage-2 augmentation and
-    SmolVLA uses none (pad 0, the default, returns the input); this is DrQ's random shift (Kostrikov et al., 2020:
-    pad 4 px of 84, replicate, crop back), offered as a study of generalisation to new layouts."""
-    if pad <= 0:
-        return images
-    B, N, C, S, _ = images.shape
-    padded = torch.nn.functional.pad(images.reshape(B * N, C, S, S), (pad,) * 4, mode="replicate")
-    off = torch.randint(0, 2 * pad + 1, (B * N, 2)).tolist()
-    return torch.stack([x[:, y:y + S, x0:x0 + S] for x, (y, x0) in zip(padded, off)]).reshape(B, N, C, S, S)
 
 
 # ----------------------------------------------------------------------------- the embedded dataset

@@ -45,7 +45,7 @@ Choices where the paper is silent (named, with their source):
   does not depend on the number of DataLoader workers.
 - `--batch_size` is per process; the effective batch is batch_size x world size.
 - no image augmentation by default (SmolVLA's; the paper names none for stage 2). `--random_shift N`
-  moves each training image by up to N px (data.random_shift, DrQ's), a study flag.
+  moves each training image by up to N px (augment.random_shift, DrQ's), a study flag.
 """
 import argparse
 import contextlib
@@ -66,7 +66,9 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
+import augment
 import data
+import launch
 import model
 
 # ----------------------------------------------------------------------------- config
@@ -431,15 +433,6 @@ class NonFiniteLoss(Exception):
     pass
 
 
-def resolve_device(cfg: TrainConfig, local_rank: int) -> torch.device:
-    if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()):
-        if not torch.cuda.is_available():
-            raise SystemExit("lfm.py: --device cuda: no CUDA device is available")
-        torch.cuda.set_device(local_rank)
-        return torch.device("cuda", local_rank)
-    return torch.device("cpu")
-
-
 class Trainer:
     """One visible training loop; rank 0 logs and writes, every rank trains its shard."""
 
@@ -484,7 +477,7 @@ class Trainer:
         for g in self.opt.param_groups:
             g["lr"] = lr
         torch.manual_seed(step_seed(cfg.seed, step, self.rank))
-        batch["images"] = data.random_shift(batch["images"], cfg.random_shift)
+        batch["images"] = augment.random_shift(batch["images"], cfg.random_shift)
         with self.autocast():
             loss, m = self.net(batch, kl_weight=klw)
         vals = torch.stack([loss.detach().float(), m["flow_loss"].detach().float(),
@@ -628,23 +621,11 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device) -> T
     return Trainer(cfg, policy, optimizer, train_ds, eval_set, device, rank, world, start, bf16)
 
 
-def init_distributed(cfg: TrainConfig) -> tuple[int, int, torch.device]:
-    """torchrun sets WORLD_SIZE/RANK/LOCAL_RANK: gloo on CPU, nccl on GPU; a plain run is rank 0 of 1."""
-    world, rank, local = (int(os.environ.get(k, d)) for k, d in (("WORLD_SIZE", 1), ("RANK", 0), ("LOCAL_RANK", 0)))
-    device = resolve_device(cfg, local)
-    if world > 1:
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-    if device.type == "cpu":  # oversubscribed cores stall every parallel op (measured: 17x slower), so leave
-        local_world = int(os.environ.get("LOCAL_WORLD_SIZE", world))  # a core to each worker and process
-        torch.set_num_threads(cfg.threads or max(1, (os.cpu_count() or 1) // local_world - cfg.num_workers))
-    return rank, world, device
-
-
 def diagnose(cfg: TrainConfig, overrides: dict) -> dict:
     """`--diagnose`: the z diagnostic of evaluate() for an existing checkpoint, on the run's held-out frames."""
     if not (Path(cfg.out) / TRAIN_STATE).is_file():
         raise SystemExit(f"--diagnose: {cfg.out} is not an lfm.py checkpoint (no {TRAIN_STATE}); pass it with --out")
-    trainer = setup(cfg, overrides, 0, 1, resolve_device(cfg, 0))
+    trainer = setup(cfg, overrides, 0, 1, launch.resolve_device(cfg.device))
     held_ds, index_lists = trainer.eval_set
     batches = (to_device(torch.utils.data.default_collate([held_ds[i] for i in idx]), trainer.policy, trainer.device)
                for idx in index_lists)
@@ -655,10 +636,6 @@ def diagnose(cfg: TrainConfig, overrides: dict) -> dict:
     return res
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt  # SIGTERM (torchrun passing on Ctrl-C, a scheduler's preemption) saves like Ctrl-C
-
-
 def main(argv=None):
     cfg, overrides = parse_args(argv)
     try:
@@ -667,24 +644,23 @@ def main(argv=None):
         raise SystemExit(f"lfm.py: {e}") from None
     if cfg.diagnose:
         return diagnose(dataclasses.replace(cfg, resume=True), overrides)
-    rank, world, device = init_distributed(cfg)
-    previous = signal.signal(signal.SIGTERM, _interrupt)
+    rank, world, device = launch.init_distributed(cfg.device, cfg.threads, cfg.num_workers)
     try:
-        trainer = setup(cfg, overrides, rank, world, device)
-        stop = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
-        if trainer.step >= stop:
-            print(f"{cfg.out} is already at step {trainer.step} (>= {stop}); nothing to do")
+        with launch.sigterm_as_interrupt():
+            trainer = setup(cfg, overrides, rank, world, device)
+            stop = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
+            if trainer.step >= stop:
+                print(f"{cfg.out} is already at step {trainer.step} (>= {stop}); nothing to do")
+                return trainer
+            trainer.run(stop)
+            if world > 1:
+                dist.barrier()
+            t = trainer.totals
+            if rank == 0:
+                print(f"done: step {trainer.step} -> {cfg.out}; {t['samples'] / max(t['time'], 1e-9):.1f} samples/s, "
+                      f"data wait {100 * t['wait'] / max(t['time'], 1e-9):.1f}% of step time; metrics {trainer.metrics_path}")
             return trainer
-        trainer.run(stop)
-        if world > 1:
-            dist.barrier()
-        t = trainer.totals
-        if rank == 0:
-            print(f"done: step {trainer.step} -> {cfg.out}; {t['samples'] / max(t['time'], 1e-9):.1f} samples/s, "
-                  f"data wait {100 * t['wait'] / max(t['time'], 1e-9):.1f}% of step time; metrics {trainer.metrics_path}")
-        return trainer
     finally:
-        signal.signal(signal.SIGTERM, previous)
         if dist.is_initialized():
             dist.destroy_process_group()
 

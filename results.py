@@ -226,7 +226,7 @@ def training(d: dict) -> str:
              + ("" if hold == 0.1 else f" (holdout_frac {hold})"), "no latent" if tc.get("no_latent") else "latent",
              f"{done} steps" + (f" of {steps} (cut short)" if done != steps else ""),
              f"batch {tc.get('batch_size')}" + (f" x {tc['world_size']} ranks" if tc.get("world_size", 1) > 1 else ""),
-             f"seed {tc.get('seed')}"]
+             f"seed {tc.get('seed')}", *([f"random shift {tc['random_shift']} px"] if tc.get("random_shift") else [])]
     return ", ".join(parts + ([f"budget {tc['budget']}"] if tc.get("budget") else []))
 
 

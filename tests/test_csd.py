@@ -78,10 +78,10 @@ def test_flip_table():
     img = np.zeros((4, 6, 3), np.uint8)
     img[:, 0] = 255  # a bright left column
     instr = "pick up the cube left of the plate and place it on the right plate"
-    out, lab, text = csd.augment(img, "middle left", instr, np.random.default_rng(0), flip_prob=1.0, jitter=False)
+    out, lab, text = csd.augment_frame(img, "middle left", instr, np.random.default_rng(0), flip_prob=1.0, jitter=False)
     assert lab == "middle right" and out[:, -1].min() == 255 and out[:, 0].max() == 0
     assert text == "pick up the cube right of the plate and place it on the left plate"
-    out, lab, text = csd.augment(img, "middle left", instr, np.random.default_rng(0), flip_prob=0.0, jitter=True)
+    out, lab, text = csd.augment_frame(img, "middle left", instr, np.random.default_rng(0), flip_prob=0.0, jitter=True)
     assert lab == "middle left" and text == instr and out.shape == img.shape
 
 

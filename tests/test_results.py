@@ -88,6 +88,9 @@ def test_training_names_a_backbone_geometry_only_when_the_init_does_not():
     d = sim_json({"tabletop_spatial": 1}, TRAIN)
     d["config"]["checkpoint"]["model_config"] = {"vlm": "csd.ckpt"}  # the backbone came from the init
     assert "init csd.ckpt," in results.training(d) and "(vlm" not in results.training(d)
+    assert "shift" not in results.training(d)  # the default, no augmentation, is not named
+    d = sim_json({"tabletop_spatial": 1}, {**TRAIN, "random_shift": 8})
+    assert "seed 0, random shift 8 px" in results.training(d)
 
 
 def test_one_suite_claim_compares_that_suite(tree):
