@@ -297,13 +297,17 @@ def grasp_md(runs: list[Run]) -> list[str]:
         let_go = share(sum(ep["grasp"] == "pinched" and ep["let_go"] for ep in eps)) \
             if all("let_go" in ep for ep in eps) else "not recorded"
         stages = [share(sum(ep["grasp"] == k for ep in eps)) for k in GRASP_STAGES]  # ... pinched, lifted
+        pinch = [ep["pinch_cm"] for ep in eps if ep.get("pinch_cm") is not None]
         rows.append([r.label, str(len(eps)), *stages[:-1], let_go, stages[-1],
-                     f"{statistics.median(low):.1f}" if low else "n/a"])
+                     f"{statistics.median(low):.1f}" if low else "n/a",
+                     "not recorded" if not any("pinch_cm" in ep for ep in eps)
+                     else f"{statistics.median(pinch):.1f} ({len(pinch)})" if pinch else "n/a"])
     if not rows:
         return ["No results file records the grasp stages yet (re-run sim_eval.py on a checkpoint to record them).", ""]
     return table(["variant", "pick episodes", "never lowered over it", "lowered, never closed there",
                   "closed there, not pinched", "pinched, not lifted", "of which let go first", "lifted",
-                  "median lowest eef height over it (cm)"], rows)
+                  "median lowest eef height over it (cm)",
+                  "median offset from its center at the first pinch (cm; episodes)"], rows)
 
 
 def paper_md() -> list[str]:
@@ -535,7 +539,8 @@ def render(runs, csd, latent, results_dir: Path, base: Path, detail=lambda path,
         "within 3 cm of it, the gripper commanded closed there, both fingers on its sides (fingers closed on its top "
         "face touch it too and do not count), lifted 2.5 cm; \"let go first\": the gripper was commanded open "
         "while it pinched the object, before ever lifting it. The expert grasps with the eef 5 cm above the "
-        "object's base.", "", *grasp_md(shown),
+        "object's base, centred on it; the offset at the first pinch is the eef's horizontal distance from the "
+        "object's center (files written since it was recorded).", "", *grasp_md(shown),
         "### Paper, LIBERO — a different benchmark (Tables 1 and 2)", "", *paper_md(),
         "### Claims, embedded suite against the paper", "", *claims_md(runs),
         "### CSD diagnostics (App. B) beside the paper's", "", *csd_md(csd, link, detail),

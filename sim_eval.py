@@ -33,8 +33,9 @@ Protocol (choices where the paper is silent, with their source):
 - Approach (tabletop only; issue 7's grounding question): per episode env.approach() -- which object the gripper
   reached first ("target" = the first sub-task's object, "other", "none") and its closest approach to the target
   in cm; for pick tasks how far the grasp of that object got (tabletop.GRASP_STAGES: far / over / closed /
-  pinched / lifted), whether it let go of a pinched object before lifting it ("let_go") and the lowest eef height
-  over it; per suite the counts and the median. LIBERO records null.
+  pinched / lifted), whether it let go of a pinched object before lifting it ("let_go"), the lowest eef height
+  over it and the eef's offset from its center at the first pinch ("pinch_cm"); per suite the counts and the
+  medians. LIBERO records null.
 - --demo_layouts DATASET (tabletop only): episode e of a task replays the layout of that task's e-th recorded
   demonstration in DATASET (its first episodes, inside lfm.py's training split) instead of init state e: does the
   policy solve the layouts it was trained on? (init_state is then -1 in the records.)
@@ -356,7 +357,7 @@ def run_job(job: dict) -> dict:
     cfg, policy = _W["cfg"], _W["policy"]
     s, t, e = job["suite"], job["task_id"], job["episode"]
     res = {**job, "steps": 0, "success": False, "reason": "other", "error": None, "reached": None, "target_cm": None,
-           "grasp": None, "low_cm": None, "let_go": None, "_policy_s": 0.0, "_sim_s": 0.0}
+           "grasp": None, "low_cm": None, "let_go": None, "pinch_cm": None, "_policy_s": 0.0, "_sim_s": 0.0}
     t0 = time.perf_counter()
     try:
         env = _get_env(s, t)
@@ -496,7 +497,8 @@ def summarize(cfg: EvalConfig, results: list[dict], config: dict, timing: dict) 
 def approach_summary(rs: list[dict]) -> dict | None:
     """Counts of the first object reached and the median closest approach to the target (tabletop only); for the
     pick tasks (newer files) how far the grasp of the target got, as counts per GRASP_STAGES, and how many of the
-    episodes that ended "pinched" had let go of it ("pinched_let_go")."""
+    episodes that ended "pinched" had let go of it ("pinched_let_go"), and the median offset from the target's center at
+    the first pinch of the episodes that let go of it and of those that did not ("median_pinch_cm": newest files)."""
     if not rs or any(r.get("reached") is None for r in rs):
         return None
     cms = [r["target_cm"] for r in rs if r["target_cm"] is not None]
@@ -505,6 +507,9 @@ def approach_summary(rs: list[dict]) -> dict | None:
     if grasp:
         out["grasp"] = {k: grasp.count(k) for k in GRASP_STAGES}
         out["pinched_let_go"] = sum(r["grasp"] == "pinched" and bool(r.get("let_go")) for r in rs)
+        med = lambda v: float(np.median(v)) if v else None
+        pinch = [(r["pinch_cm"], bool(r["let_go"])) for r in rs if r.get("pinch_cm") is not None]
+        out["median_pinch_cm"] = {"let_go": med([c for c, g in pinch if g]), "kept": med([c for c, g in pinch if not g])}
     return {**out, "median_target_cm": float(np.median(cms)) if cms else None}
 
 

@@ -10,7 +10,8 @@ The format (`sim_eval.py --json`; RESULTS_SCHEMA, checked by validate_results):
                                    "results": [{"episode": int, "seed": int, "init_state": int, "steps": int,
                                                 "success": bool, "reason": str, "error": str | null,
                                                 "reached": str | null, "target_cm": float | null,
-                                                "grasp": str | null, "low_cm": float | null}]}]}},
+                                                "grasp": str | null, "low_cm": float | null,
+                                                "let_go": bool | null, "pinch_cm": float | null}]}]}},
                         "approach": null | {"target": int, "other": int, "none": int, "median_target_cm": float,
                                             "grasp": {stage: int} (pick tasks' episodes; newer files)}}},
      "average": float,                       # mean of the suites' success rates (the paper's "Avg.")
@@ -20,7 +21,7 @@ The format (`sim_eval.py --json`; RESULTS_SCHEMA, checked by validate_results):
                 "sim_ms_per_step", "episodes_per_min"}}
     # policy_s / sim_s / setup_s: wall seconds summed over processes (sim includes rendering); cpu_s: their CPU time
 
-Older files lack the optional fields (per episode reached / target_cm, then grasp / low_cm; per suite approach and
+Older files lack the optional fields (per episode reached / target_cm, then grasp / low_cm, let_go, pinch_cm; per suite approach and
 its grasp counts); they still validate, and results.py marks what they do not record.
 """
 import math
@@ -44,7 +45,8 @@ REACHED = ("target", "other", "none")  # env.approach()["reached"] values, in ta
 GRASP_STAGES = ("far", "over", "closed", "pinched", "lifted")  # tabletop.GRASP_STAGES, in table order
 EPISODE_OPTIONAL = {"reached": NULLSTR, "target_cm": (int, float, type(None)),  # tabletop approach (newer files)
                     "grasp": NULLSTR, "low_cm": (int, float, type(None)),  # and its grasp stage (newer still)
-                    "let_go": (bool, type(None))}  # and whether it let go of the pinched target (newest)
+                    "let_go": (bool, type(None)),  # and whether it let go of the pinched target (newer)
+                    "pinch_cm": (int, float, type(None))}  # and how far off its center it was pinched (newest)
 TASK_SCHEMA = {"task_id": int, "instruction": str, "success": NUM, "steps_per_episode": NUM, "episodes": int,
                "results": [EPISODE_SCHEMA]}
 SUITE_SCHEMA = {"success": NUM, "ci95": [NUM], "steps_per_episode": NUM, "episodes": int, "failures": {str: int},
@@ -127,6 +129,11 @@ def format_table(d: dict) -> str:
                          ", ".join(f"{k} {s['approach']['grasp'][k]}" for k in GRASP_STAGES) +
                          (f" (pinched: let go {s['approach']['pinched_let_go']})" if "pinched_let_go" in s["approach"]
                           else ""))
+            mp = s["approach"].get("median_pinch_cm")
+            if mp:
+                show = lambda v: "n/a" if v is None else f"{v:.1f} cm"
+                lines.append(f"  median offset from the target's center at the first pinch: episodes that let go "
+                             f"{show(mp['let_go'])}, that did not {show(mp['kept'])}")
     tm = d["timing"]
     lines.append(f"\naverage success over {len(d['suites'])} suite(s): {d['average']:.3f}   "
                  f"wall {tm['wall_s']:.0f} s (policy {tm['policy_s']:.0f} s, simulator {tm['sim_s']:.0f} s, "

@@ -277,6 +277,7 @@ class TabletopEnv(gymnasium.Env):
         self.held_target, self._success = False, False
         self.first_reached, self.closest_target = None, np.inf
         self.grip, self.grasp_stage, self.lowest_over, self.let_go, self._pinched = -1.0, 0, np.inf, False, False
+        self.pinch_xy = np.inf  # eef's horizontal offset from the first object's center when first pinched
         return self._obs(), self._info()
 
     def step(self, action):
@@ -434,6 +435,8 @@ class TabletopEnv(gymnasium.Env):
         # the pads' inner faces stand at -+ opening: both on it and about its width apart = pinched from the sides
         sides = self.data.qpos[4] + self.data.qpos[5] > 2 * HALF - 0.01
         pinched = len(touching.get(first, ())) == 2 and sides
+        if pinched and not np.isfinite(self.pinch_xy):
+            self.pinch_xy = float(np.linalg.norm(eef[:2] - self.data.xpos[self.body[first]][:2]))
         if pinched:  # lifted as in first_lifted
             self.grasp_stage = max(self.grasp_stage, 4 if self.data.xpos[self.body[first]][2] > HALF + 0.025 else 3)
         if self.grasp_stage == 3 and self.grip <= 0 and (pinched or self._pinched):  # opened on it, not yet lifted
@@ -444,13 +447,16 @@ class TabletopEnv(gymnasium.Env):
         """{"reached": "target" | "other" | "none", "target_cm": closest approach to the first sub-task's object in
         cm (null if the eef never came low), "grasp": a GRASP_STAGES name (null for push tasks), "low_cm": the
         lowest eef height above that object's base while within REACH_XY of it, in cm (null if never; the expert
-        grasps at GRASP_Z = 5 cm), "let_go": opened the gripper on it before ever lifting it (null for push)}: did
+        grasps at GRASP_Z = 5 cm), "pinch_cm": the eef's horizontal offset from its center when the fingers first
+        pinched it, in cm (null if never; the expert pinches centred), "let_go": opened the gripper on it before ever
+        lifting it (null for push)}: did
         the arm go to the named object first (grounding), and did it grasp it?"""
         kind, first, _ = self.task.subtasks[0]
         reached = "none" if self.first_reached is None else "target" if self.first_reached == first else "other"
         cm = lambda v: None if not np.isfinite(v) else round(100 * float(v), 2)
         return {"reached": reached, "target_cm": cm(self.closest_target),
                 "grasp": None if kind == "push" else GRASP_STAGES[self.grasp_stage], "low_cm": cm(self.lowest_over),
+                "pinch_cm": cm(self.pinch_xy),
                 "let_go": None if kind == "push" else bool(self.let_go)}
 
     def failure_reason(self):

@@ -136,7 +136,17 @@ def test_grasp_table_counts_the_pick_episodes_stage_by_stage(tree):
     write(tree / "results/sim/xsvla.json", sim_json(ALL, TRAIN, approach=True, grasp=True, let_go=True))
     md = results.main(["--results", str(tree / "results"), "--readme", ""])
     let_go = sum(k <= 7 for k in picks.values())  # episode 7 failed, so ended "pinched"
-    assert row(md.split("How far the grasp")[1], "XS-VLA: CSD + LFM")[6] == f"{100 * let_go / 30:.0f} %" != "0 %"
+    cells = row(md.split("How far the grasp")[1], "XS-VLA: CSD + LFM")
+    assert cells[6] == f"{100 * let_go / 30:.0f} %" != "0 %" and cells[9] == "not recorded"
+    d = sim_json(ALL, TRAIN, approach=True, grasp=True, let_go=True)
+    eps = [ep for s in d["suites"].values() for t in s["tasks"] for ep in t["results"] if ep.get("grasp")]
+    for i, ep in enumerate(eps):  # offsets 0, 1, 2, ... cm for the pinched and lifted episodes, null for the rest
+        ep["pinch_cm"] = float(i) if ep["grasp"] in ("pinched", "lifted") else None
+    write(tree / "results/sim/xsvla.json", d)
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])
+    held = [float(i) for i, ep in enumerate(eps) if ep["grasp"] in ("pinched", "lifted")]
+    assert row(md.split("How far the grasp")[1], "XS-VLA: CSD + LFM")[9] == \
+        f"{statistics.median(held):.1f} ({len(held)})"
     d = sim_json(ALL, TRAIN, approach=True, grasp=True)
     d["suites"]["tabletop_goal"]["approach"]["grasp"]["far"] += 1
     with pytest.raises(ValueError, match="grasp: does not count every pick episode"):

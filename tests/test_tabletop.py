@@ -104,7 +104,7 @@ def test_approach_names_the_object_reached_first():
     env = T.make_env("tabletop_object", 0, render=False)  # "put the red cube in the basket"
     env.reset(options={"init_state": 2})
     assert env.approach() == {"reached": "none", "target_cm": None, "grasp": "far", "low_cm": None,
-                               "let_go": False}  # starts high
+                               "pinch_cm": None, "let_go": False}  # starts high
     expert = E.ScriptedExpert(1, seed=0)
     expert.reset(env)
     run(env, expert.act)
@@ -152,6 +152,8 @@ def test_grasp_stage_says_how_far_the_grasp_got(change, stage):
     assert (env.approach()["low_cm"] > 10.5) == (change in ("stay_high", "on_top"))
     assert (both[0] > 0) == (change in ("on_top", "let_go", None))  # on its top, both fingers did touch it
     assert env.approach()["let_go"] == (change == "let_go")
+    pinch = env.approach()["pinch_cm"]  # offset from the cube's center at the first pinch: the expert's is centred
+    assert (pinch is None) == (change in ("never_close", "stay_high", "on_top")) and (pinch is None or pinch < 1.0)
 
 
 def test_averaged_styles_fail():
