@@ -1,0 +1,117 @@
+"""Does the policy hold the grasps it was trained on? Its gripper command on the demonstrations' own frames.
+
+Issue 7's closed-loop rollouts show policies that pinch the named cube and then command the gripper open before
+lifting it ("let go first" in sim_eval.py's grasp table). This asks whether that is a misfit of the demonstrated
+grasps or a reaction to states the demonstrations never show. Method (numbered as it runs):
+  1. The policy (model.XSVLA.from_pretrained) and a tabletop-format LeRobot dataset; every frame is built exactly
+     as lfm.py trains on it (data.ChunkDataset with the checkpoint's stats and image size).
+  2. Phases around each episode's first grasp, from the recorded gripper command (+1 closes, -1 opens) and the
+     eef height (state[2]), by `grasp_phases`: "before" = the 5 frames before the first close command; "dwell" =
+     from it while the eef is within 1 cm of its height there; "carry" = the closed frames after, up to the first
+     open command. Episodes that never close (push tasks) add nothing.
+  3. On every phase frame the policy samples one chunk (z = 0, flow noise from --seed, batched) and the first
+     command's sign is read, as sim_eval.py executes it: the share of frames where it opens, per phase.
+  4. --dz and --fingers perturb the dwell frames' state before sampling (eef height raised by dz metres; both
+     finger openings raised to at least F metres), to ask which input a closed-loop let-go could be reading.
+
+    python grasp_probe.py --ckpt lfm.ckpt --dataset demos/tabletop
+    python grasp_probe.py --ckpt runs/spatial100.ckpt --dataset demos/spatial100 --dz 0.03 --json probe.json
+"""
+import argparse
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import data
+import model
+
+PHASES = ("before", "dwell", "carry")
+BEFORE, DWELL_DZ = 5, 0.01  # frames before the first close; eef rise (m) that ends the dwell
+
+
+@dataclass
+class ProbeConfig:
+    ckpt: str = "lfm.ckpt"  # policy checkpoint folder written by lfm.py
+    dataset: str = data.DEFAULT_DATASET  # tabletop-format LeRobot dataset (gripper last in the action)
+    dz: float = 0.0  # raise the eef height of the dwell frames' state by this many metres
+    fingers: float = 0.0  # raise both finger openings of the dwell frames' state to at least this (m); 0 = off
+    batch_size: int = 64  # frames per sample_actions call
+    seed: int = 0  # flow noise
+    json: str = ""  # also write the result here
+
+
+def grasp_phases(grip: np.ndarray, z: np.ndarray) -> list[tuple[int, str]]:
+    """(frame, phase) around the first grasp of one episode: grip (T,) recorded gripper commands, z (T,) eef height."""
+    closed = np.nonzero(grip > 0)[0]
+    if not len(closed):
+        return []
+    c = int(closed[0])
+    opened = np.nonzero(grip[c:] < 0)[0]
+    end = c + int(opened[0]) if len(opened) else len(grip)
+    return [(t, "before" if t < c else "dwell" if z[t] - z[c] < DWELL_DZ else "carry")
+            for t in range(max(0, c - BEFORE), end)]
+
+
+def perturb(state: torch.Tensor, norm: data.Normalizer, dz: float, fingers: float) -> torch.Tensor:
+    """Normalised (B, 8) states with the eef height raised by dz and the finger openings raised to >= fingers."""
+    raw = norm.unnormalize(data.STATE_KEY, state)
+    raw[:, 2] += dz
+    raw[:, 6:8] = raw[:, 6:8].clamp(min=fingers)
+    return norm.normalize(data.STATE_KEY, raw)
+
+
+def probe(cfg: ProbeConfig) -> dict:
+    if not (Path(cfg.ckpt) / "config.json").is_file():
+        raise SystemExit(f"--ckpt {cfg.ckpt}: no checkpoint there (a folder with config.json written by lfm.py)")
+    policy = model.XSVLA.from_pretrained(cfg.ckpt).eval()  # 1.
+    ds = data.LeRobotDataset(cfg.dataset, required_features=[data.STATE_KEY, data.ACTION_KEY])
+    chunks = data.ChunkDataset(ds, policy.cfg.chunk_size, stats=policy.stats, image_size=policy.cfg.image_size)
+    norm = data.Normalizer(policy.stats)
+    grip, z = ds.column(data.ACTION_KEY)[:, -1], ds.column(data.STATE_KEY)[:, 2]
+    frames = [(e["from_index"] + t, ph) for e in ds.episodes  # 2.
+              for t, ph in grasp_phases(grip[e["from_index"]:e["to_index"]], z[e["from_index"]:e["to_index"]])]
+    if not frames:
+        raise SystemExit(f"--dataset {cfg.dataset}: no episode closes the gripper (action[-1] > 0)")
+    position = {int(i): j for j, i in enumerate(chunks.indices)}
+    gen, opens = torch.Generator().manual_seed(cfg.seed), []
+    with torch.no_grad():
+        for s in tqdm(range(0, len(frames), cfg.batch_size), desc="grasp probe", unit="batch"):  # 3.
+            part = frames[s:s + cfg.batch_size]
+            items = torch.utils.data.default_collate([chunks[position[i]] for i, _ in part])
+            dwell = torch.tensor([ph == "dwell" for _, ph in part])
+            state = torch.where(dwell[:, None], perturb(items["state"], norm, cfg.dz, cfg.fingers), items["state"])  # 4.
+            tokens, mask = policy.tokenize(list(items["task"]))
+            noise = torch.randn((len(part), policy.cfg.chunk_size, policy.cfg.action_dim), generator=gen)
+            chunk = policy.sample_actions({"images": items["images"], "state": state, "lang_tokens": tokens,
+                                           "lang_mask": mask}, noise=noise)  # (B, chunk, action_dim)
+            opens += (norm.unnormalize(data.ACTION_KEY, chunk[:, 0].float())[:, -1] < 0).tolist()
+    phase = [ph for _, ph in frames]
+    res = {"checkpoint": cfg.ckpt, "dataset": cfg.dataset, "dz": cfg.dz, "fingers": cfg.fingers, "seed": cfg.seed,
+           **{ph: {"frames": phase.count(ph), "open": sum(o for o, p in zip(opens, phase) if p == ph),
+                   "open_frac": round(sum(o for o, p in zip(opens, phase) if p == ph) / max(phase.count(ph), 1), 4)}
+              for ph in PHASES}}
+    print(json.dumps(res))
+    if cfg.json:
+        Path(cfg.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(cfg.json).write_text(json.dumps(res, indent=1) + "\n")
+    return res
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    for f in dataclasses.fields(ProbeConfig):
+        p.add_argument(f"--{f.name}", type=type(f.default), default=f.default)
+    cfg = ProbeConfig(**vars(p.parse_args(argv)))
+    try:
+        return probe(cfg)
+    except data.DatasetError as e:
+        raise SystemExit(f"grasp_probe.py: {e}") from None
+
+
+if __name__ == "__main__":
+    main()
