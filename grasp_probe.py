@@ -13,9 +13,14 @@ grasps or a reaction to states the demonstrations never show. Method (numbered a
      command's sign is read, as sim_eval.py executes it: the share of frames where it opens, per phase.
   4. --dz and --fingers perturb the dwell frames' state before sampling (eef height raised by dz metres; both
      finger openings raised to at least F metres), to ask which input a closed-loop let-go could be reading.
+  --handover D instead runs the simulator: on each recorded episode's layout (its `seed`), the scripted expert
+  grasps the named object with its eef moved D metres along the finger pads' face (0 = centred, as recorded),
+  and the policy takes over at the first pinch for --handover_steps steps: how often does it let go of a grasp
+  it did not make, as a function of how far off centre that grasp is?
 
     python grasp_probe.py --ckpt lfm.ckpt --dataset demos/tabletop
     python grasp_probe.py --ckpt runs/spatial100.ckpt --dataset demos/spatial100 --dz 0.03 --json probe.json
+    python grasp_probe.py --ckpt runs/spatial100.ckpt --dataset demos/spatial100 --handover 0.03
 """
 import argparse
 import dataclasses
@@ -40,6 +45,9 @@ class ProbeConfig:
     dataset: str = data.DEFAULT_DATASET  # tabletop-format LeRobot dataset (gripper last in the action)
     dz: float = 0.0  # raise the eef height of the dwell frames' state by this many metres
     fingers: float = 0.0  # raise both finger openings of the dwell frames' state to at least this (m); 0 = off
+    handover: float = -1.0  # >= 0: the expert grasps this far off centre (m), then the policy drives; < 0 = off
+    handover_steps: int = 80  # policy steps after the handover
+    episodes: int = 0  # --handover: the first N recorded episodes' layouts; 0 = all
     batch_size: int = 64  # frames per sample_actions call
     seed: int = 0  # flow noise
     json: str = ""  # also write the result here
@@ -96,9 +104,61 @@ def probe(cfg: ProbeConfig) -> dict:
                    "open_frac": round(sum(o for o, p in zip(opens, phase) if p == ph) / max(phase.count(ph), 1), 4)}
               for ph in PHASES}}
     print(json.dumps(res))
-    if cfg.json:
-        Path(cfg.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(cfg.json).write_text(json.dumps(res, indent=1) + "\n")
+    return res
+
+
+def offset_expert(env, style: int, seed: int, offset: float):
+    """expert.ScriptedExpert whose descent onto the object ends `offset` m along the finger pads' face."""
+    from expert import ScriptedExpert
+    ex = ScriptedExpert(style, seed=seed)
+    ex.reset(env)
+    plan = ex._start_row
+
+    def start_row(env):
+        plan(env)
+        row = ex.rows[ex.row][1]
+        if row["to"] == "target" and row.get("z") in ("pregrasp", "grasp"):  # fingers close along (cos, sin) yaw
+            ex.path[1][:2] += offset * np.array([-np.sin(ex.style.yaw), np.cos(ex.style.yaw)])
+    ex._start_row = start_row
+    return ex
+
+
+def handover(cfg: ProbeConfig) -> dict:
+    """--handover: the expert pinches, the policy holds (or not); counts over the recorded layouts."""
+    import sim_eval
+    import tabletop
+    policy = sim_eval.ModelPolicy(sim_eval.load_checkpoint(cfg.ckpt, "cpu"))
+    eps = data.LeRobotDataset(cfg.dataset).episodes
+    if not eps or "seed" not in eps[0]:
+        raise SystemExit(f"--dataset {cfg.dataset}: its episodes record no layout 'seed' (not a tabletop recording)")
+    rows, envs = [], {}
+    for ep in tqdm(eps[:cfg.episodes or None], desc="handover", unit="ep"):
+        key = (ep["suite"], int(ep["task_id"]))
+        env = envs.get(key) or envs.setdefault(key, tabletop.make_env(*key, render=False))
+        if env.task.subtasks[0][0] == "push":
+            continue
+        obs, _ = env.reset(seed=int(ep["seed"]))
+        ex = offset_expert(env, int(ep.get("operator_id", 0)), int(ep["seed"]), cfg.handover)
+        for _ in range(env.max_episode_steps):
+            obs, _, _, _, info = env.step(ex.act(env))
+            if env.approach()["pinch_cm"] is not None:
+                break
+        else:
+            rows.append(None)  # the expert's offset grasp never pinched
+            continue
+        policy.reset(env, cfg.seed)
+        for _ in range(cfg.handover_steps):
+            if policy.wants_images():
+                obs = {**obs, "agentview_image": env.render_camera("agentview"), "wrist_image": env.render_camera("wrist")}
+            obs, _, _, _, info = env.step(policy.act(obs, env))
+        rows.append({**env.approach(), "success": bool(info["success"])})
+    held = [r for r in rows if r is not None]
+    res = {"checkpoint": cfg.ckpt, "dataset": cfg.dataset, "handover_cm": round(100 * cfg.handover, 2),
+           "handover_steps": cfg.handover_steps, "pick_episodes": len(rows), "pinched": len(held),
+           "let_go": sum(bool(r["let_go"]) for r in held), "lifted": sum(r["grasp"] == "lifted" for r in held),
+           "success": sum(r["success"] for r in held),
+           "median_pinch_cm": float(np.median([r["pinch_cm"] for r in held])) if held else None}
+    print(json.dumps(res))
     return res
 
 
@@ -108,7 +168,11 @@ def main(argv=None) -> dict:
         p.add_argument(f"--{f.name}", type=type(f.default), default=f.default)
     cfg = ProbeConfig(**vars(p.parse_args(argv)))
     try:
-        return probe(cfg)
+        res = handover(cfg) if cfg.handover >= 0 else probe(cfg)
+        if cfg.json:
+            Path(cfg.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(cfg.json).write_text(json.dumps(res, indent=1) + "\n")
+        return res
     except data.DatasetError as e:
         raise SystemExit(f"grasp_probe.py: {e}") from None
 

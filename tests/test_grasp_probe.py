@@ -42,3 +42,16 @@ def test_probe_counts_every_phase_frame_and_repeats(tmp_path):
     assert json.loads((tmp_path / "a.json").read_text()) == a and grasp_probe.main(args)["dwell"] == a["dwell"]
     with pytest.raises(SystemExit, match="no checkpoint"):
         grasp_probe.main(["--ckpt", str(tmp_path / "none"), "--dataset", ds])
+
+
+def test_handover_counts_the_grasps_the_policy_takes_over(tmp_path):
+    import record
+    ds = str(record.record(str(tmp_path / "demos"), suite="tabletop_spatial", episodes_per_task=1, workers=0,
+                           image_size=16))
+    lfm.main(["--smoke", "--dataset", ds, "--out", str(tmp_path / "p.ckpt"), "--threads", "1", "--no_latent"])
+    args = ["--ckpt", str(tmp_path / "p.ckpt"), "--dataset", ds, "--episodes", "2", "--handover_steps", "3"]
+    res = grasp_probe.main([*args, "--handover", "0"])
+    assert res["pick_episodes"] == res["pinched"] == 2 and res["median_pinch_cm"] < 1.0  # the expert pinches centred
+    assert 0 <= res["let_go"] <= 2 and res["lifted"] == 0  # 3 policy steps cannot lift a cube 2.5 cm
+    off = grasp_probe.main([*args, "--handover", "0.03"])
+    assert off["pinched"] == 2 and 2.5 < off["median_pinch_cm"] < 3.5  # the offset lands where it was asked
