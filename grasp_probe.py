@@ -98,11 +98,10 @@ def probe(cfg: ProbeConfig) -> dict:
             chunk = policy.sample_actions({"images": items["images"], "state": state, "lang_tokens": tokens,
                                            "lang_mask": mask}, noise=noise)  # (B, chunk, action_dim)
             opens += (norm.unnormalize(data.ACTION_KEY, chunk[:, 0].float())[:, -1] < 0).tolist()
-    phase = [ph for _, ph in frames]
-    res = {"checkpoint": cfg.ckpt, "dataset": cfg.dataset, "dz": cfg.dz, "fingers": cfg.fingers, "seed": cfg.seed,
-           **{ph: {"frames": phase.count(ph), "open": sum(o for o, p in zip(opens, phase) if p == ph),
-                   "open_frac": round(sum(o for o, p in zip(opens, phase) if p == ph) / max(phase.count(ph), 1), 4)}
-              for ph in PHASES}}
+    res = {"checkpoint": cfg.ckpt, "dataset": cfg.dataset, "dz": cfg.dz, "fingers": cfg.fingers, "seed": cfg.seed}
+    for ph in PHASES:
+        got = [o for o, (_, p) in zip(opens, frames) if p == ph]
+        res[ph] = {"frames": len(got), "open": sum(got), "open_frac": round(sum(got) / max(len(got), 1), 4)}
     print(json.dumps(res))
     return res
 
@@ -134,14 +133,16 @@ def handover(cfg: ProbeConfig) -> dict:
     rows, envs = [], {}
     for ep in tqdm(eps[:cfg.episodes or None], desc="handover", unit="ep"):
         key = (ep["suite"], int(ep["task_id"]))
-        env = envs.get(key) or envs.setdefault(key, tabletop.make_env(*key, render=False))
+        if key not in envs:
+            envs[key] = tabletop.make_env(*key, render=False)
+        env = envs[key]
         if env.task.subtasks[0][0] == "push":
             continue
         obs, _ = env.reset(seed=int(ep["seed"]))
         ex = offset_expert(env, int(ep.get("operator_id", 0)), int(ep["seed"]), cfg.handover)
         for _ in range(env.max_episode_steps):
             obs, _, _, _, info = env.step(ex.act(env))
-            if env.approach()["pinch_cm"] is not None:
+            if np.isfinite(env.pinch_xy):  # the first pinch (tabletop's grasp tracking)
                 break
         else:
             rows.append(None)  # the expert's offset grasp never pinched
