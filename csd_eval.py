@@ -9,9 +9,10 @@ and, for two-step instructions, by step (step_switch: where the target jumps to 
 prediction distribution and confusion against the majority-class baseline and a model B: the untrained model
 (the base `--vlm`; tiny: the same seeded random init), or `--compare`'s checkpoint, with a paired comparison
 (results.json keeps B's scores under "untrained" and says which B it was in "compare"); written as
-results.json, results.md, confusion_*.png and samples_*.jsonl, and the checkpoint's learning curve as
-curve.jsonl. csd.py's learning curve (`--eval_every`) scores a fixed subset of the natural manifest and as many
-training frames the same way (curve_samples, sample_accuracy); its points are in the checkpoint's metrics.jsonl.
+results.json, results.md (csd_report.run_md: the README's tables beside the paper's), confusion_*.png and
+samples_*.jsonl, and the checkpoint's learning curve as curve.jsonl. csd.py's learning curve (`--eval_every`)
+scores a fixed subset of the natural manifest and as many training frames the same way (curve_samples,
+sample_accuracy); its points are in the checkpoint's metrics.jsonl.
 
 The flags are csd.py's (CSDConfig); csd.py's `--eval` runs `evaluate` here:
 
@@ -34,7 +35,9 @@ import data
 import launch
 from csd import (LABELS, CSDConfig, encode, load_student, parse_label, prepare_labels,
                  student_prompt, tiny_corpus)
+from csd_report import baseline_label, run_md
 from teacher import quantize
+
 
 def make_manifests(ds, held: list[tuple[int, str]], cfg: CSDConfig) -> dict[str, list[dict]]:
     """natural: natural_size unique frames, uniform, seed 42; balanced: balanced_per_class of each class with
@@ -226,33 +229,6 @@ def confusion_png(conf: dict, path: Path, title: str):
     img.save(path)
 
 
-def baseline_label(res: dict) -> str:
-    """Model B's row name: the untrained --vlm, or the checkpoint --compare named (results.json's "compare")."""
-    return f"{'compared' if res.get('compare') else 'untrained'} ({res.get('untrained_model', '?')})"
-
-
-def markdown_report(res: dict) -> str:
-    lines = [f"# CSD diagnostics: {res['checkpoint']}", ""]
-    for name, m in res["manifests"].items():
-        lines += [f"## {name} manifest ({m['n']} frames)", "", "| model / baseline | correct | micro | macro |", "|---|---|---|---|"]
-        for key, label in (("untrained", baseline_label(res)),
-                           ("majority", f"majority baseline ({m['majority_label']})"), ("model", "CSD checkpoint")):
-            s = m[key]
-            lines.append(f"| {label} | {s['correct']}/{s['n']} | {100 * s['micro']:.1f} % | {100 * s['macro']:.1f} % |")
-        lines += ["", "| reference label | samples | correct | accuracy |", "|---|---|---|---|"]
-        for lab, v in sorted(m["model"]["per_class"].items(), key=lambda kv: -kv[1]["n"]):
-            lines.append(f"| {lab} | {v['n']} | {v['correct']} | {100 * v['acc']:.1f} % |")
-        lines += ["", "accuracy by the target's distance to the nearest grid line (0-1000 units): " + ", ".join(
-            f"{b['from']}-{b['to']} {b['correct']}/{b['n']}" for b in m.get("by_line_distance", []))]
-        lines += ["", "two-step instructions, by step (errors naming the other step's object): " + ", ".join(
-            f"step {b['step']} {b['correct']}/{b['n']} ({b['other_step']})" for b in m["by_step"])] if "by_step" in m else []
-        lines += ["", "the same by frames from the switch: " + ", ".join(
-            f"{b['from']}..{b['to']} {b['correct']}/{b['n']}" for b in m["around_switch"])] if "around_switch" in m else []
-        lines += ["", "prediction distribution: " + ", ".join(f"{k} {v}" for k, v in m["model"]["pred_dist"].items()),
-                  "", f"paired (A = checkpoint, B = {baseline_label(res)}): " + ", ".join(f"{k} {v}" for k, v in m["paired"].items()), ""]
-    return "\n".join(lines)
-
-
 FROM_CHECKPOINT = ("vlm", "dataset", "image_key", "teacher", "teacher_noise", "labels", "min_confidence",
                    "max_episodes", "holdout_frac", "image_only", "image_size", "seed")
 
@@ -312,7 +288,7 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
         print(f"eval {name}: micro {100 * m['model']['micro']:.1f} % macro {100 * m['model']['macro']:.1f} % | majority "
               f"{100 * m['majority']['micro']:.1f} % | {baseline_label(res)} {100 * m['untrained']['micro']:.1f} %")
     (folder / "results.json").write_text(json.dumps(res, indent=2))
-    (folder / "results.md").write_text(markdown_report(res))
+    (folder / "results.md").write_text(run_md(res))
     log = ckpt / "metrics.jsonl"  # the checkpoint's learning curve (csd.py --eval_every) travels with its scores
     curve = [line for line in log.read_text().splitlines() if '"heldout_micro"' in line] if log.exists() else []
     if curve:

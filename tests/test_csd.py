@@ -358,7 +358,7 @@ def test_eval_writes_manifests_and_metrics(trained, tmp_path):
     assert nat["per_task"]["model"] == [{"suite": None, "task": TWO_STEP, "n": 10, "correct": nat["model"]["correct"]}]
     steps = nat["by_step"]  # its square jumps every frame: step 2 begins at the first jump, frame 1 or soon after
     assert sum(b["n"] for b in steps) == 10 and sum(b["correct"] for b in steps) == nat["model"]["correct"]
-    assert "two-step instructions, by step" in (out / "results.md").read_text()
+    assert "Two-step instructions (\"... and then ...\"), by step" in (out / "results.md").read_text()
     for f in ("results.json", "results.md", "confusion_natural.png", "samples_natural.jsonl"):
         assert (out / f).exists(), f
     assert not (out / "curve.jsonl").exists()  # trained with the curve off: no curve to copy

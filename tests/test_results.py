@@ -280,11 +280,15 @@ def test_csd_and_latent_sections_beside_the_paper(tree):
     assert row(md, "< -60") == ["< -60", "4", "1/4 (25.0 %)", "2 of 3"] and row(md, "0 to 19")[1:3] == ["0", "-"]
     assert row(md, ">= 60")[2] == "2/2 (100.0 %)"
     assert row(md, "untrained (tiny)")[1] == "0/500" and "| suite | frames | CSD student | untrained (tiny) |" in md
+    assert "Prediction distribution" not in md  # optional: a results.json without them renders the rest
+    m["model"]["pred_dist"], m["paired"] = {"center": 300, "top left": 200}, {"only_A": 189, "only_B": 0}
     write(tree / "results/csd/default/results.json", {"checkpoint": "csd.ckpt", "untrained_model": "b.ckpt",
                                                        "compare": True, "manifests": {"natural": m}})
     md = results.main(["--results", str(tree / "results"), "--readme", ""])  # --compare's model B is not "untrained"
     assert row(md, "compared (b.ckpt)")[1:] == ["0/500", "0.0 %", "0.0 %", "-", "-", "-"]  # the paper has no such B
     assert "untrained (" not in md
+    assert "Prediction distribution (student): center 300, top left 200" in md
+    assert "Paired (A = CSD student, B = compared (b.ckpt)): only_A 189, only_B 0" in md
     write(tree / "results/latent/latent.json", {"probe_accuracy": 0.62, "chance": 1 / 3, "n_test": 90})
     md = results.main(["--results", str(tree / "results"), "--readme", ""])
     assert "**62.0 %** against chance 33.3 %" in md and "n_test 90" in md
