@@ -9,6 +9,13 @@ held-out tail covers every task. Workers are spawned processes, each with its ow
 not survive a fork). `--styles` records a subset of the operators on the same layouts (the seeds do not depend
 on it): `--styles right_mid` is the single-operator control for the multi-operator default.
 
+`--action_noise s` records DART-style demonstrations (Laskey et al. 2017, "DART: Noise Injection for Robust
+Imitation Learning"): the simulator executes the operator's action plus temporally correlated Gaussian noise
+(OU, std s in action units, step correlation NOISE_CORR, on dx, dy, dz and dyaw; never the gripper), while the
+dataset records the operator's own action at the state it reached, i.e. how it recovers. The paper trains on
+LIBERO's human demonstrations, which carry their own drift and corrections; the scripted operators are exact, so
+without noise a policy never sees a state off their paths. Default 0: no noise, the recording the results use.
+
     python record.py --suite all --episodes_per_task 10 --out demos/tabletop --workers 2
     python record.py --suite tabletop_spatial --episodes_per_task 10 --styles right_mid --out demos/spatial100_1op
 """
@@ -38,6 +45,7 @@ class RecordConfig:
     workers: int = 2  # worker processes, each with its own environments (0: in this process)
     image_size: int = 128  # camera resolution (square)
     styles: str = "all"  # operator styles, rotating: "all" or comma-separated names / ids of tabletop.EXPERT_STYLES
+    action_noise: float = 0.0  # DART noise std (action units) on the executed motion; 0: none (module docstring)
 
     def __post_init__(self):
         self.style_ids()  # fail on a bad name before anything is recorded
@@ -45,6 +53,8 @@ class RecordConfig:
             raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
         if self.image_size < 16:
             raise ValueError(f"image_size must be >= 16, got {self.image_size}")
+        if not 0 <= self.action_noise <= 1:
+            raise ValueError(f"action_noise must be in [0, 1] (action units), got {self.action_noise}")
 
     def style_ids(self) -> tuple[int, ...]:
         """--styles as operator ids; "all" = every style (the default multi-operator recording)."""
@@ -63,6 +73,27 @@ class RecordConfig:
         if len(set(ids)) != len(ids):
             raise ValueError(f"--styles {self.styles!r}: a style is listed twice")
         return tuple(ids)
+
+
+NOISE_CORR = 0.8  # DART noise: per-step correlation of the OU process (about 5 steps, 0.25 s at 20 Hz)
+NOISE_DIMS = [0, 1, 2, 5]  # dx, dy, dz, dyaw; the gripper command is executed as the operator gives it
+
+
+class ActionNoise:
+    """Stationary Ornstein-Uhlenbeck noise for the executed action: n <- c n + std sqrt(1 - c^2) xi, so every step's
+    noise has std `std` and correlation NOISE_CORR with the last. Seeded per episode, so a recording repeats."""
+
+    def __init__(self, std: float, seed: int):
+        self.std, self.rng, self.n = std, np.random.default_rng([seed, 1]), np.zeros(len(NOISE_DIMS))
+
+    def __call__(self, action: np.ndarray) -> np.ndarray:
+        if self.std == 0:
+            return action
+        xi = self.rng.standard_normal(len(NOISE_DIMS))
+        self.n = NOISE_CORR * self.n + self.std * np.sqrt(1 - NOISE_CORR ** 2) * xi
+        executed = action.copy()
+        executed[NOISE_DIMS] = np.clip(action[NOISE_DIMS] + self.n, -1, 1)
+        return executed
 
 
 _ENVS: dict = {}  # per worker process: (suite, task_id, image_size) -> env
@@ -87,6 +118,7 @@ def _record_one(job: dict) -> dict:
         _ENVS[key] = tabletop.make_env(job["suite"], job["task_id"], image_size=job["image_size"])
     env = _ENVS[key]
     operator = expert.ScriptedExpert(job["style"], seed=job["seed"])
+    noise = ActionNoise(job["action_noise"], seed=job["seed"])  # its own stream: the layout and style jitter stay
     obs, info = env.reset(seed=job["seed"])
     operator.reset(env)
     cols = {k: [] for k in (*LIBERO_IMAGE_KEYS, STATE_KEY, ACTION_KEY, TARGET_CENTER_KEY, TARGET_VISIBLE_KEY)}
@@ -99,7 +131,7 @@ def _record_one(job: dict) -> dict:
         cols[ACTION_KEY].append(action)
         cols[TARGET_CENTER_KEY].append(np.asarray(info["target_center"], np.float32))
         cols[TARGET_VISIBLE_KEY].append(bool(info["target_visible"]))
-        obs, _, terminated, truncated, info = env.step(action)
+        obs, _, terminated, truncated, info = env.step(noise(action))  # recorded: the operator's own action
         if info["success"]:
             success = True
             break
@@ -122,15 +154,17 @@ def record_jobs(cfg: RecordConfig) -> list[dict]:
     for rep in range(cfg.episodes_per_task):
         for pos, (s, t) in enumerate(tasks):
             jobs.append({"suite": s, "task_id": t, "style": styles[(rep + pos) % len(styles)],
-                         "seed": cfg.seed * 1_000_000 + len(jobs), "image_size": cfg.image_size})
+                         "seed": cfg.seed * 1_000_000 + len(jobs), "image_size": cfg.image_size,
+                         "action_noise": cfg.action_noise})
     return jobs
 
 
 def record(out: str = DEFAULT_DATASET, suite: str = "all", episodes_per_task: int = DEFAULT_EPISODES_PER_TASK,
-           seed: int = 0, workers: int = 2, image_size: int = 128, styles: str = "all") -> Path:
+           seed: int = 0, workers: int = 2, image_size: int = 128, styles: str = "all",
+           action_noise: float = 0.0) -> Path:
     """Record scripted multi-style demonstrations into a LeRobot v3.0 dataset; keep successes only."""
     import tabletop
-    cfg = RecordConfig(out, suite, episodes_per_task, seed, workers, image_size, styles)
+    cfg = RecordConfig(out, suite, episodes_per_task, seed, workers, image_size, styles, action_noise)
     out_path = Path(cfg.out)
     if (out_path / "meta/info.json").exists():
         raise SystemExit(f"--out {out_path}: a dataset is already there (delete it or choose another folder)")

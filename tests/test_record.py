@@ -63,3 +63,39 @@ def test_styles_choose_the_operators_on_the_same_layouts():
         record.main(["--styles", "slow", "--out", "unused"])
     with pytest.raises(SystemExit, match="listed twice"):
         record.main(["--styles", "1,right_mid", "--out", "unused"])
+
+
+def test_action_noise_is_a_stationary_correlated_process_on_the_motion_only():
+    noise, a = record.ActionNoise(0.5, seed=0), np.zeros(7, np.float32)
+    a[6] = 1.0
+    n = np.stack([noise(a) for _ in range(20000)])
+    assert np.all(n[:, [3, 4]] == 0) and np.all(n[:, 6] == 1)  # roll, pitch, gripper as given
+    motion = n[:, record.NOISE_DIMS]
+    assert np.allclose(motion[2000:].mean(0), 0, atol=0.05) and np.allclose(motion[2000:].std(0), 0.5, atol=0.05)
+    lag1 = np.mean([np.corrcoef(motion[1000:-1, k], motion[1001:, k])[0, 1] for k in range(4)])
+    assert abs(lag1 - record.NOISE_CORR) < 0.03
+    again = record.ActionNoise(0.5, seed=0)
+    np.testing.assert_array_equal(np.stack([again(a) for _ in range(5)]), n[:5])  # seeded per episode
+    assert record.ActionNoise(0.0, seed=0)(a) is a
+    with pytest.raises(SystemExit, match="action_noise must be in"):
+        record.main(["--action_noise", "1.5", "--out", "unused"])
+
+
+def test_a_noisy_recording_keeps_the_operators_action_at_the_state_it_reached():
+    """DART: the simulator ran action + noise, the dataset holds the operator's action; replayed step by step."""
+    cfg = record.RecordConfig(suite="tabletop_spatial", episodes_per_task=1, image_size=16, action_noise=0.5)
+    job = record.record_jobs(cfg)[0]
+    noisy, clean = record._record_one(job), record._record_one({**job, "action_noise": 0.0})
+    env = tabletop.make_env(job["suite"], job["task_id"], image_size=16)
+    operator, noise = expert.ScriptedExpert(job["style"], seed=job["seed"]), record.ActionNoise(0.5, job["seed"])
+    obs, _ = env.reset(seed=job["seed"])
+    operator.reset(env)
+    for state, action in zip(noisy["frames"][data.STATE_KEY], noisy["frames"][data.ACTION_KEY]):
+        np.testing.assert_array_equal(state, obs["state"])
+        np.testing.assert_array_equal(action, operator.act(env))
+        obs, *_ = env.step(noise(action))
+    n = min(len(noisy["frames"][data.STATE_KEY]), len(clean["frames"][data.STATE_KEY]))
+    drift = np.abs(noisy["frames"][data.STATE_KEY][:n, :3] - clean["frames"][data.STATE_KEY][:n, :3]).max()
+    assert drift > 0.005  # the noise moved the arm off the clean path (metres)
+    record.close_envs([env] + list(record._ENVS.values()))
+    record._ENVS.clear()
