@@ -56,7 +56,9 @@ TABLES = {"on": PICK + PLACE, "in": PICK + PLACE, "stack": PICK + PLACE, "push":
 class ScriptedExpert:
     """Privileged expert: follows the style's waypoint tables with linear interpolation, 20 Hz."""
 
-    def __init__(self, style, seed=None):
+    def __init__(self, style, seed=None, grasp_offset=0.0):
+        """grasp_offset: metres along the finger pads' face by which the descent onto an object to pick misses its
+        center (0: centred, the recorded demonstrations; record.py --grasp_jitter, grasp_probe.py --handover)."""
         if not 0 <= style < len(STYLES):
             raise ValueError(f"style must be in [0, {len(STYLES)}) ({EXPERT_STYLES}), got {style}")
         rng = np.random.default_rng(seed)
@@ -64,6 +66,7 @@ class ScriptedExpert:
         jitter = lambda v, s: v + rng.uniform(-s, s) if seed is not None else v
         self.style = dataclasses.replace(base, side=jitter(base.side, 0.01), hover=jitter(base.hover, 0.01),
                                          speed=jitter(base.speed, base.speed * 0.08))
+        self.grasp_offset = float(grasp_offset)
 
     def reset(self, env, subtasks=None):
         """subtasks: override the task's sub-tasks (a counterfactual operator, e.g. one that picks a distractor)."""
@@ -92,6 +95,8 @@ class ScriptedExpert:
                "behind": obj[:2] + [0, HALF + 0.035], "pushed": env.init_pos[sub[1]][:2] - [0, 0.08]}[row["to"]]
         goal = np.array([*ref, self._height(row["z"], env, sub) if "z" in row else eef[2]])
         goal[0] += self.style.side if row.get("side") else 0.0
+        if row["to"] == "target" and row.get("z") in ("pregrasp", "grasp"):  # the fingers close along (cos, sin) yaw
+            goal[:2] += self.grasp_offset * np.array([-np.sin(self.style.yaw), np.cos(self.style.yaw)])
         if "wait" in row:
             st = self.style
             n = max(1, {"close": st.close, "open": st.open, "pause": st.pause, "hold": 10}[row["wait"]])

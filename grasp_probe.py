@@ -106,26 +106,11 @@ def probe(cfg: ProbeConfig) -> dict:
     return res
 
 
-def offset_expert(env, style: int, seed: int, offset: float):
-    """expert.ScriptedExpert whose descent onto the object ends `offset` m along the finger pads' face."""
-    from expert import ScriptedExpert
-    ex = ScriptedExpert(style, seed=seed)
-    ex.reset(env)
-    plan = ex._start_row
-
-    def start_row(env):
-        plan(env)
-        row = ex.rows[ex.row][1]
-        if row["to"] == "target" and row.get("z") in ("pregrasp", "grasp"):  # fingers close along (cos, sin) yaw
-            ex.path[1][:2] += offset * np.array([-np.sin(ex.style.yaw), np.cos(ex.style.yaw)])
-    ex._start_row = start_row
-    return ex
-
-
 def handover(cfg: ProbeConfig) -> dict:
     """--handover: the expert pinches, the policy holds (or not); counts over the recorded layouts."""
     import sim_eval
     import tabletop
+    from expert import ScriptedExpert
     policy = sim_eval.ModelPolicy(sim_eval.load_checkpoint(cfg.ckpt, "cpu"))
     eps = data.LeRobotDataset(cfg.dataset).episodes
     if not eps or "seed" not in eps[0]:
@@ -139,7 +124,8 @@ def handover(cfg: ProbeConfig) -> dict:
         if env.task.subtasks[0][0] == "push":
             continue
         obs, _ = env.reset(seed=int(ep["seed"]))
-        ex = offset_expert(env, int(ep.get("operator_id", 0)), int(ep["seed"]), cfg.handover)
+        ex = ScriptedExpert(int(ep.get("operator_id", 0)), seed=int(ep["seed"]), grasp_offset=cfg.handover)
+        ex.reset(env)
         for _ in range(env.max_episode_steps):
             obs, _, _, _, info = env.step(ex.act(env))
             if np.isfinite(env.pinch_xy):  # the first pinch (tabletop's grasp tracking)

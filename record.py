@@ -15,6 +15,9 @@ Imitation Learning"): the simulator executes the operator's action plus temporal
 dataset records the operator's own action at the state it reached, i.e. how it recovers. The paper trains on
 LIBERO's human demonstrations, which carry their own drift and corrections; the scripted operators are exact, so
 without noise a policy never sees a state off their paths. Default 0: no noise, the recording the results use.
+`--grasp_jitter d` keeps the recording exact but makes the operators' grasps imprecise instead: each episode's
+descents onto an object end an offset drawn uniformly from [-d, d] m along the finger pads' face (expert.py's
+grasp_offset; stored per episode as `grasp_offset`), so off-centre pinches that are held appear in the data.
 
     python record.py --suite all --episodes_per_task 10 --out demos/tabletop --workers 2
     python record.py --suite tabletop_spatial --episodes_per_task 10 --styles right_mid --out demos/spatial100_1op
@@ -46,6 +49,7 @@ class RecordConfig:
     image_size: int = 128  # camera resolution (square)
     styles: str = "all"  # operator styles, rotating: "all" or comma-separated names / ids of tabletop.EXPERT_STYLES
     action_noise: float = 0.0  # DART noise std (action units) on the executed motion; 0: none (module docstring)
+    grasp_jitter: float = 0.0  # grasp offsets drawn from [-d, d] m along the pads' face; 0: centred (module docstring)
 
     def __post_init__(self):
         self.style_ids()  # fail on a bad name before anything is recorded
@@ -55,6 +59,8 @@ class RecordConfig:
             raise ValueError(f"image_size must be >= 16, got {self.image_size}")
         if not 0 <= self.action_noise <= 1:
             raise ValueError(f"action_noise must be in [0, 1] (action units), got {self.action_noise}")
+        if not 0 <= self.grasp_jitter <= 0.045:
+            raise ValueError(f"grasp_jitter must be in [0, 0.045] m (an object's half width), got {self.grasp_jitter}")
 
     def style_ids(self) -> tuple[int, ...]:
         """--styles as operator ids; "all" = every style (the default multi-operator recording)."""
@@ -117,7 +123,8 @@ def _record_one(job: dict) -> dict:
     if key not in _ENVS:
         _ENVS[key] = tabletop.make_env(job["suite"], job["task_id"], image_size=job["image_size"])
     env = _ENVS[key]
-    operator = expert.ScriptedExpert(job["style"], seed=job["seed"])
+    offset = float(np.random.default_rng([job["seed"], 2]).uniform(-1, 1)) * job["grasp_jitter"]
+    operator = expert.ScriptedExpert(job["style"], seed=job["seed"], grasp_offset=offset)
     noise = ActionNoise(job["action_noise"], seed=job["seed"])  # its own stream: the layout and style jitter stay
     obs, info = env.reset(seed=job["seed"])
     operator.reset(env)
@@ -138,7 +145,7 @@ def _record_one(job: dict) -> dict:
         if terminated or truncated:
             break
     frames = {k: (v if k in LIBERO_IMAGE_KEYS else np.stack(v)) for k, v in cols.items()}
-    return {**job, "success": success, "task": env.instruction, "frames": frames}
+    return {**job, "success": success, "task": env.instruction, "frames": frames, "grasp_offset": offset}
 
 
 def record_jobs(cfg: RecordConfig) -> list[dict]:
@@ -155,16 +162,16 @@ def record_jobs(cfg: RecordConfig) -> list[dict]:
         for pos, (s, t) in enumerate(tasks):
             jobs.append({"suite": s, "task_id": t, "style": styles[(rep + pos) % len(styles)],
                          "seed": cfg.seed * 1_000_000 + len(jobs), "image_size": cfg.image_size,
-                         "action_noise": cfg.action_noise})
+                         "action_noise": cfg.action_noise, "grasp_jitter": cfg.grasp_jitter})
     return jobs
 
 
 def record(out: str = DEFAULT_DATASET, suite: str = "all", episodes_per_task: int = DEFAULT_EPISODES_PER_TASK,
            seed: int = 0, workers: int = 2, image_size: int = 128, styles: str = "all",
-           action_noise: float = 0.0) -> Path:
+           action_noise: float = 0.0, grasp_jitter: float = 0.0) -> Path:
     """Record scripted multi-style demonstrations into a LeRobot v3.0 dataset; keep successes only."""
     import tabletop
-    cfg = RecordConfig(out, suite, episodes_per_task, seed, workers, image_size, styles, action_noise)
+    cfg = RecordConfig(out, suite, episodes_per_task, seed, workers, image_size, styles, action_noise, grasp_jitter)
     out_path = Path(cfg.out)
     if (out_path / "meta/info.json").exists():
         raise SystemExit(f"--out {out_path}: a dataset is already there (delete it or choose another folder)")
@@ -181,8 +188,9 @@ def record(out: str = DEFAULT_DATASET, suite: str = "all", episodes_per_task: in
             if not r["success"]:
                 discarded += 1
             else:
+                extra = {"grasp_offset": r["grasp_offset"]} if cfg.grasp_jitter else {}
                 writer.add_episode(r["frames"], r["task"], suite=r["suite"], task_id=r["task_id"], seed=r["seed"],
-                                   operator_id=r["style"], operator_style=tabletop.EXPERT_STYLES[r["style"]])
+                                   operator_id=r["style"], operator_style=tabletop.EXPERT_STYLES[r["style"]], **extra)
             bar.set_postfix(kept=len(writer.episodes), discarded=discarded, frames=writer.num_frames)
     finally:
         if pool:

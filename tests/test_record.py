@@ -99,3 +99,18 @@ def test_a_noisy_recording_keeps_the_operators_action_at_the_state_it_reached():
     assert drift > 0.005  # the noise moved the arm off the clean path (metres)
     record.close_envs([env] + list(record._ENVS.values()))
     record._ENVS.clear()
+
+
+def test_grasp_jitter_moves_the_recorded_pinch_off_centre():
+    cfg = record.RecordConfig(suite="tabletop_spatial", episodes_per_task=1, image_size=16, grasp_jitter=0.03)
+    job = record.record_jobs(cfg)[0]
+    r = record._record_one(job)
+    env = record._ENVS[(job["suite"], job["task_id"], 16)]
+    assert r["success"] and 0.005 < abs(r["grasp_offset"]) <= 0.03
+    assert abs(env.pinch_xy - abs(r["grasp_offset"])) < 0.01  # the pinch lands where the operator aimed (m)
+    assert record._record_one(job)["grasp_offset"] == r["grasp_offset"]  # drawn per episode, from its seed
+    assert record._record_one({**job, "grasp_jitter": 0.0})["grasp_offset"] == 0 and env.pinch_xy < 0.005
+    record.close_envs(record._ENVS.values())
+    record._ENVS.clear()
+    with pytest.raises(SystemExit, match="grasp_jitter must be in"):
+        record.main(["--grasp_jitter", "0.05", "--out", "unused"])
