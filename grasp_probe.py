@@ -139,6 +139,8 @@ def handover(cfg: ProbeConfig) -> dict:
                 obs = {**obs, "agentview_image": env.render_camera("agentview"), "wrist_image": env.render_camera("wrist")}
             obs, _, _, _, info = env.step(policy.act(obs, env))
         rows.append({**env.approach(), "success": bool(info["success"])})
+    for env in envs.values():
+        env.close()  # free the renderers now: an EGL context freed at interpreter exit prints a traceback
     held = [r for r in rows if r is not None]
     res = {"checkpoint": cfg.ckpt, "dataset": cfg.dataset, "handover_cm": round(100 * cfg.handover, 2),
            "handover_steps": cfg.handover_steps, "pick_episodes": len(rows), "pinched": len(held),

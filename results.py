@@ -75,7 +75,7 @@ PAPER_LIBERO = {  # variant: (paper's name, Spatial, Object, Goal, Long, Avg, st
     "image_only": ("XS-VLA w/ image-only pretrain", None, None, None, None, 87.0, 173.85),
     "csd_only": ("XS-VLA w/o LFM", None, None, None, None, 88.8, 177.90),
     "xsvla": ("XS-VLA", 93.0, 91.0, 88.0, 89.0, 90.3, 172.54)}
-CLAIMS = (  # (row a, row b, what a - b measures, column compared, the paper's pair of PAPER_LIBERO rows)
+CLAIMS = (  # (row a, row b, what a - b measures, column compared, the paper's pair of PAPER_LIBERO rows or None)
     ("csd_only", "vanilla", "CSD without LFM", "Avg", ("csd_only", "vanilla")),
     ("xsvla", "lfm_only", "CSD with LFM", "Avg", ("xsvla", "lfm_only")),
     ("xsvla", "image_only", "spatial labels vs image-only pretraining", "Avg", ("xsvla", "image_only")),
@@ -96,7 +96,12 @@ CLAIMS = (  # (row a, row b, what a - b measures, column compared, the paper's p
     ("spatial100_6k_tiny64csd_train_layouts", "spatial100_6k_tiny64_vanilla_train_layouts",
      "CSD without LFM, spatial suite, 64 image tokens, its training layouts", "Spatial", ("csd_only", "vanilla")),
     ("spatial100_6k_tiny64csd", "spatial100_6k_tiny64_vanilla", "CSD without LFM, spatial suite, 64 image tokens, "
-     "new layouts", "Spatial", ("csd_only", "vanilla")))
+     "new layouts", "Spatial", ("csd_only", "vanilla")),
+    # the demonstrations themselves: operators whose grasps land up to 4 cm off centre (record.py --grasp_jitter)
+    ("spatial100_aim4_6k_vanilla_train_layouts", "spatial100_6k_vanilla_r2_train_layouts",
+     "off-centre grasps in the demonstrations, spatial suite, its training layouts", "Spatial", None),
+    ("spatial100_aim4_6k_vanilla", "spatial100_6k_vanilla_r2", "off-centre grasps in the demonstrations, spatial "
+     "suite, new layouts", "Spatial", None))
 _SCORE = {"n": int, "correct": int, "micro": NUM, "macro": NUM, "per_class": {str: {"n": int, "correct": int}}}
 CSD_SCHEMA = {"checkpoint": str, "manifests": {str: {"n": int, "majority_label": str, "model": _SCORE,
                                                       "majority": _SCORE, "untrained": _SCORE}}}
@@ -296,8 +301,9 @@ def paper_md() -> list[str]:
 def claims_md(runs: list[Run]) -> list[str]:
     got = {r.stem: rates(r.d) for r in runs if r.d}
     lines = []
-    for a, b, what, col, (paper_a, paper_b) in CLAIMS:
-        paper = f"paper, LIBERO: {PAPER_LIBERO[paper_a][5] - PAPER_LIBERO[paper_b][5]:+.1f} average"
+    for a, b, what, col, pair in CLAIMS:
+        paper = (f"paper, LIBERO: {PAPER_LIBERO[pair[0]][5] - PAPER_LIBERO[pair[1]][5]:+.1f} average" if pair
+                 else "not measured in the paper")
         ra, rb = got.get(a, {}).get(col), got.get(b, {}).get(col)
         if ra is None or rb is None:
             lines.append(f"- {what} ({a} - {b}): not run ({paper})")

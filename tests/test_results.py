@@ -100,6 +100,11 @@ def test_one_suite_claim_compares_that_suite(tree):
     assert ("- CSD without LFM, spatial suite, new layouts (spatial100_6k - spatial100_6k_vanilla): +20.0 points "
             "Spatial, 30 [11, 60] vs 10 [2, 40], intervals overlap (paper, LIBERO: +6.0 average)") in md
     assert "its training layouts (spatial100_6k_train_layouts - spatial100_6k_vanilla_train_layouts): not run" in md
+    write(tree / "results/sim/spatial100_aim4_6k_vanilla.json", sim_json({"tabletop_spatial": 2}, TRAIN))
+    write(tree / "results/sim/spatial100_6k_vanilla_r2.json", sim_json({"tabletop_spatial": 1}, TRAIN))
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])  # a comparison the paper does not make
+    assert ("new layouts (spatial100_aim4_6k_vanilla - spatial100_6k_vanilla_r2): +10.0 points Spatial, 20 [6, 51] "
+            "vs 10 [2, 40], intervals overlap (not measured in the paper)") in md
 
 
 def test_approach_table_only_for_files_that_record_it(tree):
