@@ -14,13 +14,17 @@ Imitation Learning"): the simulator executes the operator's action plus temporal
 (OU, std s in action units, step correlation NOISE_CORR, on dx, dy, dz and dyaw; never the gripper), while the
 dataset records the operator's own action at the state it reached, i.e. how it recovers. The paper trains on
 LIBERO's human demonstrations, which carry their own drift and corrections; the scripted operators are exact, so
-without noise a policy never sees a state off their paths. Default 0: no noise, the recording the results use.
+without noise a policy never sees a state off their paths. Default 0: no noise. With action chunks it hurt: the
+labels after a frame correct noise not yet drawn at it (EXPERIMENTS.md, "Demonstrations whose grasps land off
+centre").
 `--grasp_jitter d` keeps the recording exact but makes the operators' grasps imprecise instead: each episode's
 descents onto an object end an offset drawn uniformly from [-d, d] m along the finger pads' face (expert.py's
 grasp_offset; stored per episode as `grasp_offset`), so off-centre pinches that are held appear in the data.
+Default 0: centred, the recording behind the README's default figures.
 
     python record.py --suite all --episodes_per_task 10 --out demos/tabletop --workers 2
     python record.py --suite tabletop_spatial --episodes_per_task 10 --styles right_mid --out demos/spatial100_1op
+    python record.py --suite tabletop_spatial --episodes_per_task 10 --grasp_jitter 0.04 --out demos/spatial100_aim4
 """
 from __future__ import annotations
 
