@@ -592,7 +592,7 @@ def train(cfg: CSDConfig) -> Path:
     if world > 1:
         torch.distributed.barrier()
     if rank == 0:
-        print(f"csd: {step + 1} steps ({(step + 1 - start) / max(time.time() - t0, 1e-9):.2f} steps/s) -> {out}")
+        print(f"csd: {done} steps ({(done - start) / max(time.time() - t0, 1e-9):.2f} steps/s) -> {out}")
     return out
 
 
