@@ -42,6 +42,7 @@ Protocol (choices where the paper is silent, with their source):
 - Parallel: --workers W processes (spawn), each with its own simulators and policy and torch.set_num_threads(1);
   under torchrun the episode list is sharded over ranks (gloo) and gathered with all_gather_object. Every episode
   is a pure function of (suite, task, episode, seed), so results are identical for any W or world size.
+  Ctrl-C or SIGTERM stops every worker and writes nothing (one line says how many episodes had finished).
 - 95 % interval: Wilson score interval on the suite's successes (episodes pooled across tasks).
 
 Results JSON: --json, default runs/sim_eval/<suite>_<policy>.json; its format, schema and checks live in
@@ -63,6 +64,7 @@ import json
 import multiprocessing as mp
 import os
 import re
+import signal
 import sys
 import time
 import zlib
@@ -77,6 +79,7 @@ from tqdm import tqdm
 
 import data
 import expert
+import launch
 import tabletop
 from libero_env import LIBERO_STEP_LIMITS, LiberoEnv, import_libero, libero_task_names
 from sim_results import EPISODE_OPTIONAL, EPISODE_SCHEMA, GRASP_STAGES, REACHED, format_table, validate_results, wilson
@@ -417,23 +420,33 @@ def rollout(env, policy, obs: dict, limit: int, res: dict, video) -> dict:
 
 
 def run_local(cfg: EvalConfig, jobs: list[dict], desc: str = "eval") -> list[dict]:
-    """Run jobs in this process (workers == 1) or in a spawn pool; results sorted by episode key."""
+    """Run jobs in this process (workers == 1) or in a spawn pool; results sorted by episode key.
+
+    Ctrl-C or SIGTERM stops the workers at once and exits with one line; no partial JSON is written (a partial
+    table would read as a finished one)."""
     results, ok = [], 0
     bar = tqdm(total=len(jobs), desc=desc, unit="ep", disable=cfg.quiet)
     pool = None
     try:
-        if cfg.workers > 1:
-            pool = mp.get_context("spawn").Pool(cfg.workers, _worker_init, (dataclasses.asdict(cfg),))
-            chunk = max(1, min(cfg.episodes_per_task, len(jobs) // (2 * cfg.workers)))  # whole tasks where possible
-            it = pool.imap_unordered(_run_job_timed, jobs, chunksize=chunk)
-        else:
-            _worker_init(dataclasses.asdict(cfg))
-            it = map(_run_job_timed, jobs)
-        for r in it:
-            results.append(r)
-            ok += r["success"]
-            bar.update(1)
-            bar.set_postfix(success=f"{ok / len(results):.2f}", steps=r["steps"], last=r["reason"])
+        with launch.sigterm_as_interrupt():
+            if cfg.workers > 1:
+                pool = mp.get_context("spawn").Pool(cfg.workers, _pool_init, (dataclasses.asdict(cfg),))
+                chunk = max(1, min(cfg.episodes_per_task, len(jobs) // (2 * cfg.workers)))  # whole tasks where possible
+                it = pool.imap_unordered(_run_job_timed, jobs, chunksize=chunk)
+            else:
+                _worker_init(dataclasses.asdict(cfg))
+                it = map(_run_job_timed, jobs)
+            for r in it:
+                results.append(r)
+                ok += r["success"]
+                bar.update(1)
+                bar.set_postfix(success=f"{ok / len(results):.2f}", steps=r["steps"], last=r["reason"])
+    except KeyboardInterrupt:
+        if pool is not None:
+            pool.terminate()  # close() + join() would wait for every queued episode
+            pool.join()
+            pool = None
+        raise SystemExit(f"sim_eval: interrupted after {len(results)} of {len(jobs)} episodes; nothing written")
     finally:
         bar.close()
         if pool is not None:
@@ -442,6 +455,12 @@ def run_local(cfg: EvalConfig, jobs: list[dict], desc: str = "eval") -> list[dic
         else:
             _drop_env()
     return sorted(results, key=job_key)
+
+
+def _pool_init(cfg_dict: dict):
+    """A pool worker leaves Ctrl-C to its parent, which terminates the pool (no traceback per worker)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _worker_init(cfg_dict)
 
 
 def _run_job_timed(job: dict) -> dict:

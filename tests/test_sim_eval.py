@@ -294,3 +294,52 @@ def test_torchrun_shards_episodes_and_gathers_the_same_results(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     ddp = json.loads((tmp_path / "ddp.json").read_text())
     assert ddp["config"]["world_size"] == 2 and ddp["suites"] == single["suites"]
+
+
+def _group_members(pgid: int) -> list[int]:
+    """Live processes of one process group (Linux /proc); zombies count as gone."""
+    from pathlib import Path
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid and fields[0] != "Z":  # fields: state, ppid, pgrp, ...
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+@pytest.mark.skipif(not __import__("pathlib").Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_sigterm_stops_the_workers_and_writes_nothing(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+    repo = Path(sim_eval.__file__).resolve().parent
+    out = tmp_path / "r.json"
+    cmd = [sys.executable, str(repo / "sim_eval.py"), "--policy", "random", "--suite", "tabletop_all",
+           "--episodes_per_task", "50", "--workers", "2", "--quiet", "--json", str(out)]
+    proc = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        deadline = time.time() + 120
+        while len(_group_members(proc.pid)) < 3 and time.time() < deadline:  # the parent and its two workers
+            time.sleep(0.2)
+        assert len(_group_members(proc.pid)) >= 3, "the worker pool never started"
+        time.sleep(2)  # let the workers take their first jobs
+        proc.send_signal(signal.SIGTERM)  # to the parent only, as a scheduler or `kill` sends it
+        _, err = proc.communicate(timeout=60)
+        deadline = time.time() + 20
+        while _group_members(proc.pid) and time.time() < deadline:
+            time.sleep(0.2)
+        assert _group_members(proc.pid) == [], "workers outlived their parent"
+        assert proc.returncode != 0 and "interrupted after" in err.strip().splitlines()[-1], err[-2000:]
+        assert not out.exists()
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
