@@ -101,7 +101,13 @@ CLAIMS = (  # (row a, row b, what a - b measures, column compared, the paper's p
     ("spatial100_aim4_6k_vanilla_train_layouts", "spatial100_6k_vanilla_r2_train_layouts",
      "off-centre grasps in the demonstrations, spatial suite, its training layouts", "Spatial", None),
     ("spatial100_aim4_6k_vanilla", "spatial100_6k_vanilla_r2", "off-centre grasps in the demonstrations, spatial "
-     "suite, new layouts", "Spatial", None))
+     "suite, new layouts", "Spatial", None),
+    # CSD on the off-centre recording: the 66.2 % wide 64-token student against no CSD (16 tokens: two changes)
+    ("spatial100_aim4_6k_tiny64wcsd_train_layouts", "spatial100_aim4_6k_vanilla_train_layouts",
+     "CSD without LFM (64-token wide student vs none at 16 tokens), off-centre grasps, spatial suite, its training "
+     "layouts", "Spatial", ("csd_only", "vanilla")),
+    ("spatial100_aim4_6k_tiny64wcsd", "spatial100_aim4_6k_vanilla", "CSD without LFM (64-token wide student vs "
+     "none at 16 tokens), off-centre grasps, spatial suite, new layouts", "Spatial", ("csd_only", "vanilla")))
 _SCORE = {"n": int, "correct": int, "micro": NUM, "macro": NUM, "per_class": {str: {"n": int, "correct": int}}}
 CSD_SCHEMA = {"checkpoint": str, "manifests": {str: {"n": int, "majority_label": str, "model": _SCORE,
                                                       "majority": _SCORE, "untrained": _SCORE}}}
