@@ -2,6 +2,7 @@
 import copy
 import importlib.util
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -298,7 +299,6 @@ def test_torchrun_shards_episodes_and_gathers_the_same_results(tmp_path):
 
 def _group_members(pgid: int) -> list[int]:
     """Live processes of one process group (Linux /proc); zombies count as gone."""
-    from pathlib import Path
     pids = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
@@ -310,14 +310,13 @@ def _group_members(pgid: int) -> list[int]:
     return pids
 
 
-@pytest.mark.skipif(not __import__("pathlib").Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
 def test_sigterm_stops_the_workers_and_writes_nothing(tmp_path):
     import os
     import signal
     import subprocess
     import sys
     import time
-    from pathlib import Path
     repo = Path(sim_eval.__file__).resolve().parent
     out = tmp_path / "r.json"
     cmd = [sys.executable, str(repo / "sim_eval.py"), "--policy", "random", "--suite", "tabletop_all",
