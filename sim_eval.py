@@ -443,9 +443,7 @@ def run_local(cfg: EvalConfig, jobs: list[dict], desc: str = "eval") -> list[dic
                 bar.set_postfix(success=f"{ok / len(results):.2f}", steps=r["steps"], last=r["reason"])
     except KeyboardInterrupt:
         if pool is not None:
-            pool.terminate()  # close() + join() would wait for every queued episode
-            pool.join()
-            pool = None
+            pool.terminate()  # close() + join() alone would wait for every queued episode
         raise SystemExit(f"sim_eval: interrupted after {len(results)} of {len(jobs)} episodes; nothing written")
     finally:
         bar.close()
