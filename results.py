@@ -107,7 +107,16 @@ CLAIMS = (  # (row a, row b, what a - b measures, column compared, the paper's p
      "CSD without LFM (64-token wide student vs none at 16 tokens), off-centre grasps, spatial suite, its training "
      "layouts", "Spatial", ("csd_only", "vanilla")),
     ("spatial100_aim4_6k_tiny64wcsd", "spatial100_aim4_6k_vanilla", "CSD without LFM (64-token wide student vs "
-     "none at 16 tokens), off-centre grasps, spatial suite, new layouts", "Spatial", ("csd_only", "vanilla")))
+     "none at 16 tokens), off-centre grasps, spatial suite, new layouts", "Spatial", ("csd_only", "vanilla")),
+    # the clean pair: the same 64-token wide geometry without CSD, same schedule, stopped at the same step (5,239)
+    ("spatial100_aim4_6k_tiny64wcsd_train_layouts", "spatial100_aim4_6k_tiny64wvanilla_train_layouts",
+     "CSD without LFM (same 64-token wide geometry), off-centre grasps, spatial suite, its training layouts",
+     "Spatial", ("csd_only", "vanilla")),
+    ("spatial100_aim4_6k_tiny64wcsd", "spatial100_aim4_6k_tiny64wvanilla", "CSD without LFM (same 64-token wide "
+     "geometry), off-centre grasps, spatial suite, new layouts", "Spatial", ("csd_only", "vanilla")),
+    ("spatial100_aim4_6k_tiny64wcsd_30ep", "spatial100_aim4_6k_tiny64wvanilla_30ep", "CSD without LFM (same "
+     "64-token wide geometry), off-centre grasps, spatial suite, the first 30 evaluation layouts per task", "Spatial",
+     ("csd_only", "vanilla")))
 _SCORE = {"n": int, "correct": int, "micro": NUM, "macro": NUM, "per_class": {str: {"n": int, "correct": int}}}
 CSD_SCHEMA = {"checkpoint": str, "manifests": {str: {"n": int, "majority_label": str, "model": _SCORE,
                                                       "majority": _SCORE, "untrained": _SCORE}}}
