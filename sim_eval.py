@@ -62,6 +62,7 @@ import dataclasses
 import inspect
 import json
 import multiprocessing as mp
+import multiprocessing.util
 import os
 import re
 import signal
@@ -456,8 +457,11 @@ def run_local(cfg: EvalConfig, jobs: list[dict], desc: str = "eval") -> list[dic
 
 
 def _pool_init(cfg_dict: dict):
-    """A pool worker leaves Ctrl-C to its parent, which terminates the pool (no traceback per worker)."""
+    """A pool worker leaves Ctrl-C to its parent, which terminates the pool (no traceback per worker), and frees
+    its simulator's GL context on a clean exit, before the interpreter's own exit hooks have torn EGL down (left
+    to those, the renderer's finalizer printed an EGL_NOT_INITIALIZED traceback from every worker)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    mp.util.Finalize(None, _drop_env, exitpriority=0)
     _worker_init(cfg_dict)
 
 

@@ -342,3 +342,10 @@ def test_sigterm_stops_the_workers_and_writes_nothing(tmp_path):
             os.killpg(proc.pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
+
+
+def test_pool_workers_free_their_renderers_and_exit_quietly(tmp_path, tiny_ckpt, capfd):
+    """Left to the interpreter's exit hooks, each rendering worker printed an EGL_NOT_INITIALIZED traceback."""
+    run(tmp_path, "--ckpt", tiny_ckpt, "--suite", "tabletop_spatial", "--tasks", "0,1", "--episodes_per_task", "1",
+        "--max_steps", "2", "--workers", "2")
+    assert "Traceback" not in capfd.readouterr().err
