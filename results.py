@@ -116,6 +116,9 @@ CLAIMS = (  # (row a, row b, what a - b measures, column compared, the paper's p
      "geometry), off-centre grasps, spatial suite, new layouts", "Spatial", ("csd_only", "vanilla")),
     ("spatial100_aim4_6k_tiny64wcsd_seed10", "spatial100_aim4_6k_tiny64wvanilla_seed10", "CSD without LFM (same "
      "64-token wide geometry), off-centre grasps, spatial suite, new layouts 10-19 of each task (--seed 10)",
+     "Spatial", ("csd_only", "vanilla")),
+    ("spatial100_aim4_6k_tiny64wcsd_seed20", "spatial100_aim4_6k_tiny64wvanilla_seed20", "CSD without LFM (same "
+     "64-token wide geometry), off-centre grasps, spatial suite, new layouts 20-39 of each task (--seed 20)",
      "Spatial", ("csd_only", "vanilla")))
 _SCORE = {"n": int, "correct": int, "micro": NUM, "macro": NUM, "per_class": {str: {"n": int, "correct": int}}}
 CSD_SCHEMA = {"checkpoint": str, "manifests": {str: {"n": int, "majority_label": str, "model": _SCORE,
