@@ -75,7 +75,16 @@ PAPER_LIBERO = {  # variant: (paper's name, Spatial, Object, Goal, Long, Avg, st
     "image_only": ("XS-VLA w/ image-only pretrain", None, None, None, None, 87.0, 173.85),
     "csd_only": ("XS-VLA w/o LFM", None, None, None, None, 88.8, 177.90),
     "xsvla": ("XS-VLA", 93.0, 91.0, 88.0, 89.0, 90.3, 172.54)}
-CLAIMS = (  # (row a, row b, what a - b measures, column compared, the paper's pair of PAPER_LIBERO rows or None)
+
+
+def new_layouts(stem: str) -> tuple[str, ...]:
+    """One policy's files on init states 0-9, 10-19 (--seed 10) and 20-39 (--seed 20), pooled in a claim."""
+    return stem, f"{stem}_seed10", f"{stem}_seed20"
+
+
+# (row a, row b, what a - b measures, column compared, the paper's pair of PAPER_LIBERO rows or None); a row is a
+# stem under results/sim/ or a tuple of stems pooled (claim_side)
+CLAIMS = (
     ("csd_only", "vanilla", "CSD without LFM", "Avg", ("csd_only", "vanilla")),
     ("xsvla", "lfm_only", "CSD with LFM", "Avg", ("xsvla", "lfm_only")),
     ("xsvla", "image_only", "spatial labels vs image-only pretraining", "Avg", ("xsvla", "image_only")),
@@ -119,6 +128,9 @@ CLAIMS = (  # (row a, row b, what a - b measures, column compared, the paper's p
      "Spatial", ("csd_only", "vanilla")),
     ("spatial100_aim4_6k_tiny64wcsd_seed20", "spatial100_aim4_6k_tiny64wvanilla_seed20", "CSD without LFM (same "
      "64-token wide geometry), off-centre grasps, spatial suite, new layouts 20-39 of each task (--seed 20)",
+     "Spatial", ("csd_only", "vanilla")),
+    (new_layouts("spatial100_aim4_6k_tiny64wcsd"), new_layouts("spatial100_aim4_6k_tiny64wvanilla"), "CSD without "
+     "LFM (same 64-token wide geometry), off-centre grasps, spatial suite, new layouts 0-39 of each task pooled",
      "Spatial", ("csd_only", "vanilla")))
 _SCORE = {"n": int, "correct": int, "micro": NUM, "macro": NUM, "per_class": {str: {"n": int, "correct": int}}}
 CSD_SCHEMA = {"checkpoint": str, "manifests": {str: {"n": int, "majority_label": str, "model": _SCORE,
@@ -316,21 +328,44 @@ def paper_md() -> list[str]:
     return table(["variant", "paper's name", *COLUMNS, "Avg", "steps / episode"], rows)
 
 
+def tally(d: dict, col: str) -> tuple[int, int] | None:
+    """(successes, episodes) of one column of a file ("Avg": all four suites), None where the file lacks it."""
+    cols = columns(d)
+    if (len(cols) != len(COLUMNS)) if col == "Avg" else (col not in cols):
+        return None
+    eps = [ep for c, s in cols.items() if col in ("Avg", c) for t in s["tasks"] for ep in t["results"]]
+    return sum(bool(ep["success"]) for ep in eps), len(eps)
+
+
+def claim_side(files: dict[str, dict], side: str | tuple[str, ...], col: str) -> tuple[str, tuple | None, str]:
+    """One side of a claim: its name, (success, lo, hi) and how it is printed. A tuple of stems is pooled: the
+    episodes of every file added up (several evaluation seeds of one policy), the interval Wilson on the sum."""
+    if isinstance(side, str):
+        r = rates(files[side]).get(col) if side in files else None
+        return side, r, cell(r)
+    counts = [tally(files[s], col) if s in files else None for s in side]
+    if None in counts:
+        return f"({' + '.join(side)})", None, cell(None)
+    k, n = map(sum, zip(*counts))
+    r = (k / n, *wilson(k, n))
+    return f"({' + '.join(side)})", r, f"{cell(r)} ({k} of {n})"
+
+
 def claims_md(runs: list[Run]) -> list[str]:
-    got = {r.stem: rates(r.d) for r in runs if r.d}
+    files = {r.stem: r.d for r in runs if r.d}
     lines = []
     for a, b, what, col, pair in CLAIMS:
         paper = (f"paper, LIBERO: {PAPER_LIBERO[pair[0]][5] - PAPER_LIBERO[pair[1]][5]:+.1f} average" if pair
                  else "not measured in the paper")
-        ra, rb = got.get(a, {}).get(col), got.get(b, {}).get(col)
+        (na, ra, ca), (nb, rb, cb) = claim_side(files, a, col), claim_side(files, b, col)
         if ra is None or rb is None:
-            lines.append(f"- {what} ({a} - {b}): not run ({paper})")
+            lines.append(f"- {what} ({na} - {nb}): not run ({paper})")
             continue
         (pa, la, ha), (pb, lb, hb) = ra, rb
         overlap = "intervals overlap" if la <= hb and lb <= ha else "intervals disjoint"
         where = "average" if col == "Avg" else col
-        lines.append(f"- {what} ({a} - {b}): {100 * (pa - pb):+.1f} points {where}, "
-                     f"{cell(ra)} vs {cell(rb)}, {overlap} ({paper})")
+        lines.append(f"- {what} ({na} - {nb}): {100 * (pa - pb):+.1f} points {where}, "
+                     f"{ca} vs {cb}, {overlap} ({paper})")
     bar = [r.stem for r in runs if r.d and r.d["config"]["checkpoint"] and "Avg" in rates(r.d)
            and rates(r.d)["Avg"][0] >= 0.8 and min(v[0] for v in rates(r.d).values()) >= 0.6]
     return [*lines, f"- issue 7's bar (average >= 80 %, every suite >= 60 %): met by {', '.join(bar) or 'no row'}", ""]

@@ -107,6 +107,26 @@ def test_one_suite_claim_compares_that_suite(tree):
             "vs 10 [2, 40], intervals overlap (not measured in the paper)") in md
 
 
+def test_pooled_claim_adds_up_the_episodes_of_each_file(tree):
+    stem, base = "spatial100_aim4_6k_tiny64wcsd", "spatial100_aim4_6k_tiny64wvanilla"
+    for suffix, k_csd, k_base in (("", 3, 1), ("_seed10", 2, 0), ("_seed20", 1, 0)):
+        write(tree / f"results/sim/{stem}{suffix}.json", sim_json({"tabletop_spatial": k_csd}, TRAIN))
+        write(tree / f"results/sim/{base}{suffix}.json", sim_json({"tabletop_spatial": k_base}, TRAIN))
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])
+    pooled = next(line for line in md.splitlines() if "new layouts 0-39 of each task pooled" in line)
+    assert f"({stem} + {stem}_seed10 + {stem}_seed20) - ({base} + {base}_seed10 + {base}_seed20)" in pooled
+    # 6 of 30 against 1 of 30, Wilson on the sums (not the mean of three files' rates or intervals)
+    assert pooled.endswith("+16.7 points Spatial, 20 [10, 37] (6 of 30) vs 3 [1, 17] (1 of 30), intervals overlap "
+                           "(paper, LIBERO: +6.0 average)")
+    (tree / f"results/sim/{base}_seed20.json").unlink()  # one file missing: the pooled side is not run
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])
+    pooled = next(line for line in md.splitlines() if "new layouts 0-39 of each task pooled" in line)
+    assert pooled.endswith(f"{base}_seed20)): not run (paper, LIBERO: +6.0 average)")
+    assert results.tally(sim_json(ALL, TRAIN), "Avg") == (18, 40)
+    assert results.tally(sim_json(ALL, TRAIN), "Goal") == (0, 10)
+    assert results.tally(sim_json({"tabletop_spatial": 1}, TRAIN), "Avg") is None
+
+
 def test_approach_table_only_for_files_that_record_it(tree):
     md = results.main(["--results", str(tree / "results"), "--readme", ""])
     assert "No results file records the approach analysis yet" in md  # old files still load
