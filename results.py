@@ -131,6 +131,16 @@ CLAIMS = (
      "Spatial", ("csd_only", "vanilla")),
     (new_layouts("spatial100_aim4_6k_tiny64wcsd"), new_layouts("spatial100_aim4_6k_tiny64wvanilla"), "CSD without "
      "LFM (same 64-token wide geometry), off-centre grasps, spatial suite, new layouts 0-39 of each task pooled",
+     "Spatial", ("csd_only", "vanilla")),
+    # a second training seed of the no-CSD side (lfm.py --seed 1: another random init and data order)
+    ("spatial100_aim4_6k_tiny64wvanilla_s1_train_layouts", "spatial100_aim4_6k_tiny64wvanilla_train_layouts",
+     "run to run: the same no-CSD recipe trained with --seed 1 vs seed 0, spatial suite, its training layouts",
+     "Spatial", None),
+    ("spatial100_aim4_6k_tiny64wcsd_train_layouts", "spatial100_aim4_6k_tiny64wvanilla_s1_train_layouts",
+     "CSD without LFM (same 64-token wide geometry) vs the no-CSD seed-1 run, spatial suite, its training layouts",
+     "Spatial", ("csd_only", "vanilla")),
+    (new_layouts("spatial100_aim4_6k_tiny64wcsd"), new_layouts("spatial100_aim4_6k_tiny64wvanilla_s1"), "CSD "
+     "without LFM (same 64-token wide geometry) vs the no-CSD seed-1 run, spatial suite, new layouts 0-39 pooled",
      "Spatial", ("csd_only", "vanilla")))
 _SCORE = {"n": int, "correct": int, "micro": NUM, "macro": NUM, "per_class": {str: {"n": int, "correct": int}}}
 CSD_SCHEMA = {"checkpoint": str, "manifests": {str: {"n": int, "majority_label": str, "model": _SCORE,
@@ -237,11 +247,12 @@ def training(d: dict) -> str:
         return f"not recorded in {ckpt.get('path')}"
     steps, done = tc.get("steps"), tc.get("step", tc.get("steps"))
     hold = tc.get("holdout_frac", 0.1)
+    stopped = "stopped by --stop_after" if tc.get("stop_after") and tc.get("stop_after") == done else "cut short"
     vlm = (ckpt.get("model_config") or {}).get("vlm")  # a named geometry (--vlm tiny64) when it is not the init
     init = f"init {tc.get('init')}" + (f" (vlm {vlm})" if vlm not in (None, "tiny", tc.get("init")) else "")
     parts = [f"preset {tc.get('preset')}", init, f"data {tc.get('dataset')}"
              + ("" if hold == 0.1 else f" (holdout_frac {hold})"), "no latent" if tc.get("no_latent") else "latent",
-             f"{done} steps" + (f" of {steps} (cut short)" if done != steps else ""),
+             f"{done} steps" + (f" of {steps} ({stopped})" if done != steps else ""),
              f"batch {tc.get('batch_size')}" + (f" x {tc['world_size']} ranks" if tc.get("world_size", 1) > 1 else ""),
              f"seed {tc.get('seed')}", *([f"random shift {tc['random_shift']} px"] if tc.get("random_shift") else [])]
     return ", ".join(parts + ([f"budget {tc['budget']}"] if tc.get("budget") else []))

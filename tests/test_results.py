@@ -91,6 +91,10 @@ def test_training_names_a_backbone_geometry_only_when_the_init_does_not():
     assert "shift" not in results.training(d)  # the default, no augmentation, is not named
     d = sim_json({"tabletop_spatial": 1}, {**TRAIN, "random_shift": 8})
     assert "seed 0, random shift 8 px" in results.training(d)
+    d = sim_json({"tabletop_spatial": 1}, {**TRAIN, "stop_after": 1500})  # a planned stop, not an interruption
+    assert "1500 steps of 3000 (stopped by --stop_after)" in results.training(d)
+    d = sim_json({"tabletop_spatial": 1}, {**TRAIN, "stop_after": 2000})  # interrupted before its planned stop
+    assert "1500 steps of 3000 (cut short)" in results.training(d)
 
 
 def test_one_suite_claim_compares_that_suite(tree):
