@@ -210,8 +210,7 @@ def rates(d: dict) -> dict[str, tuple[float, float, float]]:
     cols = columns(d)
     out = {c: (s["success"], *s["ci95"]) for c, s in cols.items()}
     if len(cols) == len(COLUMNS):
-        eps = [ep for s in cols.values() for t in s["tasks"] for ep in t["results"]]
-        out["Avg"] = (d["average"], *wilson(sum(ep["success"] for ep in eps), len(eps)))
+        out["Avg"] = (d["average"], *wilson(*tally(d, "Avg")))
     return out
 
 
