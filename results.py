@@ -205,6 +205,15 @@ def columns(d: dict) -> dict[str, dict]:
     return {SUFFIX[s.rsplit("_", 1)[-1]]: v for s, v in d["suites"].items() if s.rsplit("_", 1)[-1] in SUFFIX}
 
 
+def tally(d: dict, col: str) -> tuple[int, int] | None:
+    """(successes, episodes) of one column of a file ("Avg": all four suites), None where the file lacks it."""
+    cols = columns(d)
+    if (len(cols) != len(COLUMNS)) if col == "Avg" else (col not in cols):
+        return None
+    eps = [ep for c, s in cols.items() if col in ("Avg", c) for t in s["tasks"] for ep in t["results"]]
+    return sum(bool(ep["success"]) for ep in eps), len(eps)
+
+
 def rates(d: dict) -> dict[str, tuple[float, float, float]]:
     """Column -> (success, lo, hi) for the suites present and "Avg" when all four are."""
     cols = columns(d)
@@ -336,15 +345,6 @@ def paper_md() -> list[str]:
     fmt = lambda v, f="{:.1f}": "-" if v is None else f.format(v)
     rows = [[VARIANTS[k], v[0], *(fmt(x) for x in v[1:6]), fmt(v[6], "{:.2f}")] for k, v in PAPER_LIBERO.items()]
     return table(["variant", "paper's name", *COLUMNS, "Avg", "steps / episode"], rows)
-
-
-def tally(d: dict, col: str) -> tuple[int, int] | None:
-    """(successes, episodes) of one column of a file ("Avg": all four suites), None where the file lacks it."""
-    cols = columns(d)
-    if (len(cols) != len(COLUMNS)) if col == "Avg" else (col not in cols):
-        return None
-    eps = [ep for c, s in cols.items() if col in ("Avg", c) for t in s["tasks"] for ep in t["results"]]
-    return sum(bool(ep["success"]) for ep in eps), len(eps)
 
 
 def claim_side(files: dict[str, dict], side: str | tuple[str, ...], col: str) -> tuple[str, tuple | None, str]:
