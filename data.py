@@ -455,6 +455,16 @@ def compute_stats(ds: LeRobotDataset, keys) -> dict:
     return stats
 
 
+def norm_stats(ds: LeRobotDataset, keys, say=None) -> dict:
+    """Per-dim normalisation stats keyed by feature name (mean, std, min, max): meta/stats.json where it has them
+    for every key, else computed from the data (`say`, if given, is told so: it takes a while)."""
+    have = ds.stats and all(k in ds.stats and "mean" in ds.stats[k] and "std" in ds.stats[k] for k in keys)
+    if not have and say:
+        say(f"computing normalisation stats for {', '.join(keys)} ({len(ds)} frames)")
+    stats = {k: ds.stats[k] for k in keys} if have else compute_stats(ds, keys)
+    return {k: {s: v for s, v in d.items() if s in ("mean", "std", "min", "max")} for k, d in stats.items()}
+
+
 class Normalizer:
     """x_norm = (x - mean) / max(std, 1e-3) per feature key; numpy or torch in, same type out."""
 
@@ -512,8 +522,7 @@ class ChunkDataset(torch.utils.data.Dataset):
             raise DatasetError(f"{ds.root}: dataset has no feature {missing} (it has: {', '.join(sorted(ds.features))})")
         self.ds, self.chunk_size, self.image_size = ds, int(chunk_size), int(image_size)
         self.image_keys, self.state_key, self.action_key = list(image_keys), state_key, action_key
-        self.stats = stats if stats is not None else (ds.stats if ds.stats and all(
-            k in ds.stats for k in (state_key, action_key)) else compute_stats(ds, [state_key, action_key]))
+        self.stats = stats if stats is not None else norm_stats(ds, [state_key, action_key])
         self.normalizer = Normalizer(self.stats)
         chosen = ds.episodes if episodes is None else [ds.episodes[e] for e in episodes]
         self.indices = np.concatenate([np.arange(e["from_index"], e["to_index"]) for e in chosen] or [np.zeros(0, int)])

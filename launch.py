@@ -1,5 +1,6 @@
-"""Process setup shared by the training scripts (csd.py, lfm.py): the device, the torchrun process group, CPU
-threads, and SIGTERM handled like Ctrl-C so that an interrupted run keeps its finished steps.
+"""Process setup for the training scripts (csd.py, lfm.py): the device, the torchrun process group, CPU threads,
+SIGTERM handled like Ctrl-C so that an interrupted run keeps its finished steps, and (lfm.py) a data order that is
+a pure function of (seed, step, rank), so that a resumed run repeats an uninterrupted one.
 
 torchrun sets WORLD_SIZE, RANK, LOCAL_RANK and LOCAL_WORLD_SIZE; a plain run is rank 0 of 1. On CPU each process
 gets cores / local processes - its loader workers threads (at least 1): oversubscribed cores stall every parallel
@@ -52,3 +53,54 @@ def sigterm_as_interrupt():
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+# ----------------------------------------------------------------------------- the data order across processes
+def step_seed(seed: int, step: int, rank: int = 0) -> int:
+    """Seed of the model's random draws (tau, eps, z noise, dropout) at one step on one rank."""
+    return (seed * 1_000_003 + step) * 1024 + rank
+
+
+class StepBatchSampler(torch.utils.data.Sampler):
+    """Batches of dataset indices for steps [start, stop) on one rank: a pure function of (seed, step, rank)."""
+
+    def __init__(self, n: int, batch_size: int, seed: int, start: int, stop: int, rank: int = 0, world: int = 1):
+        self.n, self.batch_size, self.seed, self.start, self.stop = n, batch_size, seed, start, stop
+        self.rank, self.world, self._order = rank, world, (-1, None)
+        self.per_epoch = n // (batch_size * world)
+        if self.per_epoch < 1:
+            raise SystemExit(f"{n} training frames cannot fill one batch of {batch_size} x {world} processes")
+
+    def epoch_order(self, epoch: int) -> torch.Tensor:
+        if self._order[0] != epoch:  # one permutation per epoch, seeded by (seed, epoch)
+            self._order = (epoch, torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed * 7919 + epoch)))
+        return self._order[1]
+
+    def batch(self, step: int) -> list[int]:
+        epoch, k = divmod(step, self.per_epoch)
+        g0 = (k * self.world + self.rank) * self.batch_size
+        return self.epoch_order(epoch)[g0:g0 + self.batch_size].tolist()
+
+    def __iter__(self):
+        for step in range(self.start, self.stop):
+            yield self.batch(step)
+
+    def __len__(self) -> int:
+        return max(0, self.stop - self.start)
+
+
+def _worker_init(_):
+    torch.set_num_threads(1)
+    # Ctrl-C and SIGTERM are the main process's to handle (it saves, then shuts the workers down): a signal sent to
+    # the whole group (Ctrl-C, `pkill -f lfm.py`, a scheduler) must not kill a worker first and crash the step.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def make_loader(ds, sampler, workers: int, device) -> torch.utils.data.DataLoader:
+    """ds in the sampler's batches; worker processes (0: none) decode with one thread each and leave signals to the
+    main process."""
+    kw = dict(num_workers=workers, pin_memory=device.type == "cuda", worker_init_fn=_worker_init)
+    if workers > 0:
+        kw.update(prefetch_factor=4, persistent_workers=False)
+    return torch.utils.data.DataLoader(ds, batch_sampler=sampler, **kw)

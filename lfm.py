@@ -38,7 +38,7 @@ Choices where the paper is silent (named, with their source):
 - held-out diagnostics use the last `holdout_frac` of the episodes (data.split_episodes); the
   policy trains on the rest. `--holdout_frac 0` trains on every episode and then reports the
   diagnostic on training frames (labelled as such).
-- data order is a pure function of (seed, step, rank): epoch e is a permutation seeded by
+- data order is a pure function of (seed, step, rank) (launch.StepBatchSampler): epoch e is a permutation seeded by
   (seed, e), step k of the epoch takes its k-th global batch and rank r its r-th slice; the
   model's random draws (tau, eps, z noise, dropout) are seeded by (seed, step, rank). So a
   resumed run repeats an uninterrupted one exactly on CPU (same thread count), and the order
@@ -54,7 +54,6 @@ import json
 import math
 import os
 import shutil
-import signal
 import sys
 import time
 import typing
@@ -206,39 +205,6 @@ def kl_weight_at(step: int, kl_weight: float, warmup_steps: int) -> float:
     return kl_weight * min(1.0, step / warmup_steps)
 
 
-def step_seed(seed: int, step: int, rank: int = 0) -> int:
-    """Seed of the model's random draws (tau, eps, z noise, dropout) at one step on one rank."""
-    return (seed * 1_000_003 + step) * 1024 + rank
-
-
-class StepBatchSampler(torch.utils.data.Sampler):
-    """Batches of dataset indices for steps [start, stop) on one rank: a pure function of (seed, step, rank)."""
-
-    def __init__(self, n: int, batch_size: int, seed: int, start: int, stop: int, rank: int = 0, world: int = 1):
-        self.n, self.batch_size, self.seed, self.start, self.stop = n, batch_size, seed, start, stop
-        self.rank, self.world, self._order = rank, world, (-1, None)
-        self.per_epoch = n // (batch_size * world)
-        if self.per_epoch < 1:
-            raise SystemExit(f"lfm.py: {n} training frames cannot fill one batch of {batch_size} x {world} processes")
-
-    def epoch_order(self, epoch: int) -> torch.Tensor:
-        if self._order[0] != epoch:  # one permutation per epoch, seeded by (seed, epoch)
-            self._order = (epoch, torch.randperm(self.n, generator=torch.Generator().manual_seed(self.seed * 7919 + epoch)))
-        return self._order[1]
-
-    def batch(self, step: int) -> list[int]:
-        epoch, k = divmod(step, self.per_epoch)
-        g0 = (k * self.world + self.rank) * self.batch_size
-        return self.epoch_order(epoch)[g0:g0 + self.batch_size].tolist()
-
-    def __iter__(self):
-        for step in range(self.start, self.stop):
-            yield self.batch(step)
-
-    def __len__(self) -> int:
-        return max(0, self.stop - self.start)
-
-
 # ----------------------------------------------------------------------------- data
 def open_dataset(cfg: TrainConfig, image_keys: list[str], rank: int) -> data.LeRobotDataset:
     """The training dataset, validated for the features the policy needs before anything trains."""
@@ -259,16 +225,6 @@ def open_dataset(cfg: TrainConfig, image_keys: list[str], rank: int) -> data.LeR
     return ds
 
 
-def dataset_stats(ds: data.LeRobotDataset, keys: list[str]) -> dict:
-    """Per-dim normalisation stats keyed by feature name (mean, std, min, max): meta/stats.json where it has them,
-    else computed from the data."""
-    have = ds.stats and all(k in ds.stats and "mean" in ds.stats[k] and "std" in ds.stats[k] for k in keys)
-    if not have:
-        print(f"computing normalisation stats for {', '.join(keys)} ({len(ds)} frames)")
-    stats = {k: ds.stats[k] for k in keys} if have else data.compute_stats(ds, keys)
-    return {k: {s: v for s, v in d.items() if s in ("mean", "std", "min", "max")} for k, d in stats.items()}
-
-
 def check_stats(stats: dict, mcfg, state_key: str, action_key: str, where: str):
     """Stats must exist for state and action and have the model's dims."""
     for key, dim in ((state_key, mcfg.state_dim), (action_key, mcfg.action_dim)):
@@ -286,21 +242,6 @@ def to_device(items: dict, policy, device) -> dict:
     keys = ("images", "state", "actions", "action_is_pad")
     return {**{k: items[k].to(device, non_blocking=nb) for k in keys},
             "lang_tokens": tokens.to(device), "lang_mask": mask.to(device)}
-
-
-def _worker_init(_):
-    torch.set_num_threads(1)
-    # Ctrl-C and SIGTERM are the main process's to handle (it saves, then shuts the workers down): a signal sent to
-    # the whole group (Ctrl-C, `pkill -f lfm.py`, a scheduler) must not kill a worker first and crash the step.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-
-
-def make_loader(ds, sampler, workers: int, device) -> torch.utils.data.DataLoader:
-    kw = dict(num_workers=workers, pin_memory=device.type == "cuda", worker_init_fn=_worker_init)
-    if workers > 0:
-        kw.update(prefetch_factor=4, persistent_workers=False)
-    return torch.utils.data.DataLoader(ds, batch_sampler=sampler, **kw)
 
 
 # ----------------------------------------------------------------------------- policy and checkpoints
@@ -476,7 +417,7 @@ class Trainer:
         klw = kl_weight_at(step, cfg.kl_weight, cfg.kl_warmup_steps)
         for g in self.opt.param_groups:
             g["lr"] = lr
-        torch.manual_seed(step_seed(cfg.seed, step, self.rank))
+        torch.manual_seed(launch.step_seed(cfg.seed, step, self.rank))
         batch["images"] = augment.random_shift(batch["images"], cfg.random_shift)
         with self.autocast():
             loss, m = self.net(batch, kl_weight=klw)
@@ -518,8 +459,8 @@ class Trainer:
 
     def run(self, stop: int):
         cfg = self.cfg
-        sampler = StepBatchSampler(len(self.train_ds), cfg.batch_size, cfg.seed, self.step, stop, self.rank, self.world)
-        loader = iter(make_loader(self.train_ds, sampler, cfg.num_workers, self.device))
+        sampler = launch.StepBatchSampler(len(self.train_ds), cfg.batch_size, cfg.seed, self.step, stop, self.rank, self.world)
+        loader = iter(launch.make_loader(self.train_ds, sampler, cfg.num_workers, self.device))
         fh = self.open_metrics()
         bar = tqdm(total=stop, initial=self.step, desc="lfm", unit="step", disable=self.rank != 0, dynamic_ncols=True)
         self.policy.train()
@@ -593,7 +534,7 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device) -> T
         say(f"resuming {cfg.out} at step {start}" + (f" (model flags {sorted(overrides)} ignored: the checkpoint's "
                                                     f"config is used)" if overrides else ""))
     else:
-        stats = dataset_stats(ds, [cfg.state_key, cfg.action_key]) if rank == 0 or world == 1 else None
+        stats = data.norm_stats(ds, [cfg.state_key, cfg.action_key], say=print) if rank == 0 or world == 1 else None
         if world > 1:
             holder = [stats]
             dist.broadcast_object_list(holder, src=0)

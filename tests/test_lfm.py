@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import data
+import launch
 import lfm
 import backbone
 import model
@@ -86,12 +87,12 @@ def test_bool_flags_parse_as_in_csd_and_bench():
 
 
 def test_sampler_is_a_pure_function_of_seed_step_rank():
-    a = lfm.StepBatchSampler(20, 3, seed=1, start=0, stop=6)
-    b = lfm.StepBatchSampler(20, 3, seed=1, start=4, stop=6)
+    a = launch.StepBatchSampler(20, 3, seed=1, start=0, stop=6)
+    b = launch.StepBatchSampler(20, 3, seed=1, start=4, stop=6)
     assert list(a)[4:] == list(b)
     epoch0 = sum(list(a)[:6], [])
     assert len(set(epoch0)) == 18  # no frame twice within an epoch
-    r0, r1 = (lfm.StepBatchSampler(20, 3, seed=1, start=0, stop=3, rank=r, world=2) for r in (0, 1))
+    r0, r1 = (launch.StepBatchSampler(20, 3, seed=1, start=0, stop=3, rank=r, world=2) for r in (0, 1))
     for x, y in zip(r0, r1):
         assert not set(x) & set(y)  # ranks see disjoint shards
 
