@@ -73,7 +73,7 @@ from tqdm import tqdm
 import augment
 import data
 import launch
-from teacher import LABELS, LabelStore, OracleTeacher, flip_label, label_frames, load_qwen_teacher
+from teacher import LABELS, LabelStore, flip_label, label_frames, make_teacher
 
 TRAIN_PROMPT = ("Identify the physical object that the instruction asks the robot to manipulate. "
                 "Return exactly one coarse position label from the predefined 3x3 spatial vocabulary.")
@@ -219,40 +219,22 @@ def frame_indices(ds, episodes: list[int], stride: int = 1) -> np.ndarray:
     return idx[fr[idx] % stride == 0]
 
 
-def make_teacher(cfg: CSDConfig, device):
-    if cfg.teacher == "oracle":
-        return OracleTeacher(cfg.teacher_noise, cfg.seed)
-    if cfg.teacher_noise:
-        raise SystemExit("--teacher_noise corrupts the oracle only (a VLM teacher errs on its own)")
-    return load_qwen_teacher(cfg.teacher, device, cfg.teacher_batch, cfg.seed)
-
-
-def labeled(ds, store: LabelStore, indices: np.ndarray) -> list[tuple[int, str]]:
-    """(dataset index, label) for the accepted annotations among indices."""
-    ep, fr = ds.column("episode_index"), ds.column("frame_index")
-    out = []
-    for i in indices:
-        r = store.get(ep[i], fr[i])
-        if r is not None and r["label"] is not None:
-            out.append((int(i), r["label"]))
-    return out
-
-
 def prepare_labels(cfg: CSDConfig, ds, device) -> tuple[LabelStore, list, list]:
     """Label the frames CSD uses (training frames at the stride, all held-out frames) and split them."""
     train_eps, held_eps = select_episodes(ds, cfg)
     tr, he = frame_indices(ds, train_eps, cfg.frame_stride), frame_indices(ds, held_eps, 1)
-    teacher = make_teacher(cfg, device) if cfg.teacher == "oracle" else None
+    new_teacher = lambda: make_teacher(cfg.teacher, cfg.teacher_noise, device, cfg.teacher_batch, cfg.seed)
+    teacher = new_teacher() if cfg.teacher == "oracle" else None
     name = teacher.name if teacher else Path(cfg.teacher).name
     store = LabelStore(cfg.labels or LabelStore.default_path(ds.root, name)).load()
     ep, fr = ds.column("episode_index"), ds.column("frame_index")
     need = np.concatenate([tr, he])
     if any((ep[i], fr[i]) not in store for i in need):
-        teacher = teacher or make_teacher(cfg, device)
+        teacher = teacher or new_teacher()
         store = label_frames(ds, teacher, need, store, cfg.image_key, cfg.min_confidence)
     else:
         print(f"labels: reusing {store.path} ({len(store)} frames, teacher {name})")
-    return store, labeled(ds, store, tr), labeled(ds, store, he)
+    return store, store.accepted(ds, tr), store.accepted(ds, he)
 
 
 def sampling_weights(labels: list[str]) -> np.ndarray:

@@ -207,6 +207,15 @@ def image_only_qwen_processor_cls():
     return ImageOnlyQwen3VLProcessor
 
 
+def make_teacher(name: str, noise: float, device: torch.device, batch_size: int = 8, seed: int = 0):
+    """"oracle" (with its label noise) or a Qwen3-VL hub id / folder; noise is the oracle's alone."""
+    if name == "oracle":
+        return OracleTeacher(noise, seed)
+    if noise:
+        raise SystemExit("--teacher_noise corrupts the oracle only (a VLM teacher errs on its own)")
+    return load_qwen_teacher(name, device, batch_size, seed)
+
+
 def load_qwen_teacher(name_or_path: str, device: torch.device, batch_size: int = 8, seed: int = 0) -> QwenTeacher:
     from transformers import Qwen3VLForConditionalGeneration
     dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
@@ -262,6 +271,12 @@ class LabelStore:
 
     def get(self, episode_index: int, frame_index: int) -> dict | None:
         return self.rows.get((int(episode_index), int(frame_index)))
+
+    def accepted(self, ds, indices: np.ndarray) -> list[tuple[int, str]]:
+        """(dataset index, label) for the frames among indices whose annotation was accepted."""
+        ep, fr = ds.column("episode_index"), ds.column("frame_index")
+        rows = ((int(i), self.get(ep[i], fr[i])) for i in indices)
+        return [(i, r["label"]) for i, r in rows if r is not None and r["label"] is not None]
 
     def __contains__(self, key) -> bool:
         return (int(key[0]), int(key[1])) in self.rows
