@@ -141,7 +141,21 @@ CLAIMS = (
      "Spatial", ("csd_only", "vanilla")),
     (new_layouts("spatial100_aim4_6k_tiny64wcsd"), new_layouts("spatial100_aim4_6k_tiny64wvanilla_s1"), "CSD "
      "without LFM (same 64-token wide geometry) vs the no-CSD seed-1 run, spatial suite, new layouts 0-39 pooled",
-     "Spatial", ("csd_only", "vanilla")))
+     "Spatial", ("csd_only", "vanilla")),
+    # a second seed of the CSD side (csd.py --seed 1 student, lfm.py --seed 1), and both seeds of each side pooled
+    ("spatial100_aim4_6k_tiny64wcsd_s1_train_layouts", "spatial100_aim4_6k_tiny64wcsd_train_layouts",
+     "run to run: the CSD recipe with seed 1 in both stages vs seed 0, spatial suite, its training layouts",
+     "Spatial", None),
+    (new_layouts("spatial100_aim4_6k_tiny64wcsd_s1"), new_layouts("spatial100_aim4_6k_tiny64wcsd"), "run to run: "
+     "the CSD recipe with seed 1 in both stages vs seed 0, spatial suite, new layouts 0-39 pooled", "Spatial", None),
+    (tuple(f"spatial100_aim4_6k_tiny64wcsd{s}_train_layouts" for s in ("", "_s1")),
+     tuple(f"spatial100_aim4_6k_tiny64wvanilla{s}_train_layouts" for s in ("", "_s1")), "CSD without LFM (same "
+     "64-token wide geometry), two training seeds a side pooled, spatial suite, its training layouts", "Spatial",
+     ("csd_only", "vanilla")),
+    (sum((new_layouts(f"spatial100_aim4_6k_tiny64wcsd{s}") for s in ("", "_s1")), ()),
+     sum((new_layouts(f"spatial100_aim4_6k_tiny64wvanilla{s}") for s in ("", "_s1")), ()), "CSD without LFM (same "
+     "64-token wide geometry), two training seeds a side pooled, spatial suite, new layouts 0-39", "Spatial",
+     ("csd_only", "vanilla")))
 _SCORE = {"n": int, "correct": int, "micro": NUM, "macro": NUM, "per_class": {str: {"n": int, "correct": int}}}
 CSD_SCHEMA = {"checkpoint": str, "manifests": {str: {"n": int, "majority_label": str, "model": _SCORE,
                                                       "majority": _SCORE, "untrained": _SCORE}}}
