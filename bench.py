@@ -145,8 +145,8 @@ def main():
     t0 = time.perf_counter()
     policy = M.XSVLA(M.XSVLAConfig.preset(bc.preset, pretrained=False)).to(device)
     build_s = time.perf_counter() - t0
-    n_total = sum(p.numel() for p in policy.parameters())
-    n_train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
+    n_train, n_frozen = M.count_params(policy)
+    n_total = n_train + n_frozen
     print(f"{bc.preset}: {n_total / 1e6:.1f}M parameters ({n_train / 1e6:.1f}M trainable), built in {build_s:.1f} s")
     one = make_batch(policy, 1, device)
     noise = torch.randn(1, policy.cfg.chunk_size, policy.cfg.action_dim, device=device)

@@ -383,8 +383,8 @@ def set_trainable(vlm, freeze_vision: bool) -> tuple[int, int]:
     vision = vlm.model.vision_model
     for p in vision.parameters():
         p.requires_grad_(not freeze_vision)
-    n_train = sum(p.numel() for p in vlm.parameters() if p.requires_grad)
-    return n_train, sum(p.numel() for p in vlm.parameters()) - n_train
+    from model import count_params
+    return count_params(vlm)
 
 
 def save_checkpoint(vlm, processor, out: Path, cfg: CSDConfig, step: int, optimizer=None, log_path=None):

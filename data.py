@@ -365,6 +365,10 @@ class LeRobotDataset:
             arr = arr.reshape((len(arr), *shape))
         return arr
 
+    def dim(self, key: str) -> int:
+        """Values per frame of a feature (its shape's product; 1 for a scalar)."""
+        return int(np.prod(self.features[key].get("shape") or [1]))
+
     def column(self, key: str) -> np.ndarray:
         """A whole non-image column as numpy: (N,) for scalar features, (N, *shape) otherwise."""
         if key not in self._cols:

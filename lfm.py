@@ -248,23 +248,6 @@ def to_device(items: dict, policy, device) -> dict:
 TRAIN_STATE = "training_state.pt"  # optimizer state and step, inside the checkpoint folder (weights_only load)
 
 
-def feature_dim(ds: data.LeRobotDataset, key: str) -> int:
-    return int(np.prod(ds.features[key].get("shape") or [1]))
-
-
-def print_transfer_report(report: dict, init: str):
-    """load_csd_backbone's report: what was copied from the stage-1 checkpoint, what was not, and why."""
-    print(f"transfer report ({init} -> policy VLM): copied {len(report['copied'])} tensors, "
-          f"skipped {len(report['skipped'])}")
-    by_reason: dict[str, list[str]] = {}
-    for name, reason in report["skipped"]:
-        by_reason.setdefault(str(reason), []).append(name)
-    lines = [(f"skipped ({reason})", names) for reason, names in by_reason.items()]
-    lines += [(k, list(v)) for k, v in report.items() if k not in ("copied", "skipped")]
-    for what, names in lines:
-        print(f"  {what}: {len(names)}: {', '.join(map(str, names[:3]))}{' ...' if len(names) > 3 else ''}")
-
-
 def check_init(init: str):
     """--init must be a SmolVLM checkpoint folder (csd.ckpt/), checked before anything is built from it."""
     path = Path(init) / "config.json"
@@ -281,7 +264,7 @@ def check_init(init: str):
 def build_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], stats: dict):
     """XSVLA for this dataset's dims; --init loads the VLM from the stage-1 checkpoint and reports the transfer
     (App. A.1: theta_VLM(0) <- theta_CSD; the checkpoint's geometry and tokenizer, so no hub download)."""
-    dims = dict(state_dim=feature_dim(ds, cfg.state_key), action_dim=feature_dim(ds, cfg.action_key),
+    dims = dict(state_dim=ds.dim(cfg.state_key), action_dim=ds.dim(cfg.action_key),
                 num_cameras=len(image_keys), use_latent=not cfg.no_latent)
     init = cfg.init if cfg.init.lower() != "none" else None
     if init:
@@ -292,7 +275,7 @@ def build_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], s
         torch.manual_seed(cfg.seed)  # the random parts (tiny VLM, expert, CVAE) start the same for a seed
         policy = model.XSVLA(mcfg)
         if init:
-            print_transfer_report(model.load_csd_backbone(policy, init), init)
+            print(model.format_transfer_report(model.load_csd_backbone(policy, init), init))
     except (TypeError, ValueError, OSError) as e:
         raise SystemExit(f"lfm.py: building the policy{f' from --init {init}' if init else ''}: {e}") from None
     policy.stats = stats
@@ -332,8 +315,7 @@ def make_optimizer(policy, cfg: TrainConfig) -> torch.optim.Optimizer:
 
 
 def param_counts(policy) -> str:
-    train = sum(p.numel() for p in policy.parameters() if p.requires_grad)
-    frozen = sum(p.numel() for p in policy.parameters() if not p.requires_grad)
+    train, frozen = model.count_params(policy)
     return f"{train / 1e6:.2f}M trainable, {frozen / 1e6:.2f}M frozen"
 
 
@@ -445,13 +427,17 @@ class Trainer:
                             self.metrics_path)
         self.last_saved = self.step
 
-    def run_eval(self, fh, bar):
+    def held_out_eval(self) -> dict:
+        """evaluate() on the fixed diagnostic frames (eval_batches_for), as the model is now."""
         held_ds, index_lists = self.eval_set
-        if self.rank != 0 or not index_lists:
-            return
         batches = (to_device(torch.utils.data.default_collate([held_ds[i] for i in idx]), self.policy, self.device)
                    for idx in index_lists)
-        ev = evaluate(self.policy, batches, len(index_lists), seed=12345, autocast=self.autocast)
+        return evaluate(self.policy, batches, len(index_lists), seed=12345, autocast=self.autocast)
+
+    def run_eval(self, fh, bar):
+        if self.rank != 0 or not self.eval_set[1]:
+            return
+        ev = self.held_out_eval()
         split = "heldout" if self.cfg.holdout_frac > 0 else "train"
         self.log(fh, {"step": self.step, "eval_split": split, **{f"eval_{k}": v for k, v in ev.items()}})
         bar.write(f"step {self.step} eval ({split}): flow z {ev['flow_loss_z']:.4f}  z=0 {ev['flow_loss_z0']:.4f}  "
@@ -506,7 +492,7 @@ def resume_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], 
     where = f"--resume {cfg.out}"
     check_stats(policy.stats, policy.cfg, cfg.state_key, cfg.action_key, where)
     want = {"use_latent": not cfg.no_latent, "num_cameras": len(image_keys),
-            "state_dim": feature_dim(ds, cfg.state_key), "action_dim": feature_dim(ds, cfg.action_key)}
+            "state_dim": ds.dim(cfg.state_key), "action_dim": ds.dim(cfg.action_key)}
     bad = {k: (getattr(policy.cfg, k), v) for k, v in want.items() if getattr(policy.cfg, k) != v}
     if bad:
         raise SystemExit(f"lfm.py: {where}: the checkpoint does not fit this run "
@@ -567,12 +553,8 @@ def diagnose(cfg: TrainConfig, overrides: dict) -> dict:
     if not (Path(cfg.out) / TRAIN_STATE).is_file():
         raise SystemExit(f"--diagnose: {cfg.out} is not an lfm.py checkpoint (no {TRAIN_STATE}); pass it with --out")
     trainer = setup(cfg, overrides, 0, 1, launch.resolve_device(cfg.device))
-    held_ds, index_lists = trainer.eval_set
-    batches = (to_device(torch.utils.data.default_collate([held_ds[i] for i in idx]), trainer.policy, trainer.device)
-               for idx in index_lists)
-    ev = evaluate(trainer.policy, batches, len(index_lists), seed=12345, autocast=trainer.autocast)
     res = {"checkpoint": cfg.out, "step": trainer.step, "split": "heldout" if cfg.holdout_frac > 0 else "train",
-           "frames": sum(len(i) for i in index_lists), **ev}
+           "frames": sum(len(i) for i in trainer.eval_set[1]), **trainer.held_out_eval()}
     print(json.dumps(res))
     return res
 

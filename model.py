@@ -165,17 +165,23 @@ def use_bf16(dtype: str, device: torch.device, paper_scale: bool) -> bool:
 
 
 # ----------------------------------------------------------------------------------------------- backbone
+def count_params(module: nn.Module) -> tuple[int, int]:
+    """(trainable, frozen) parameter counts."""
+    train = sum(p.numel() for p in module.parameters() if p.requires_grad)
+    return train, sum(p.numel() for p in module.parameters()) - train
+
+
 def truncate_text_layers(vlm, n: int):
     """Keep the first n text layers (App. A.1: 16 for SmolVLM2); asserts the result and reports the count."""
     text = vlm.model.text_model if hasattr(vlm, "lm_head") else vlm.text_model
     total = len(text.layers)
     if not 1 <= n <= total:
         raise ValueError(f"num_vlm_layers={n}, but the text model has {total} layers")
-    before = sum(p.numel() for p in vlm.parameters())
+    before = sum(count_params(vlm))
     text.layers = text.layers[:n]
     text.config.num_hidden_layers = n  # LlamaModel iterates layers[:config.num_hidden_layers]; cache sized from it
     assert len(text.layers) == n and text.config.num_hidden_layers == n
-    after = sum(p.numel() for p in vlm.parameters())
+    after = sum(count_params(vlm))
     print(f"truncate_text_layers: {total} -> {n} text layers, {before / 1e6:.1f}M -> {after / 1e6:.1f}M parameters")
     return vlm
 
@@ -544,3 +550,17 @@ def load_csd_backbone(policy: XSVLA, csd_dir) -> dict:
     have = set(copied)
     return {"copied": copied, "skipped": skipped,
             "policy_only": [k for k in policy.state_dict() if k not in have]}
+
+
+def format_transfer_report(report: dict, source: str) -> str:
+    """load_csd_backbone's report in a few lines: what was copied from `source`, what was not, and why."""
+    lines = [f"transfer report ({source} -> policy VLM): copied {len(report['copied'])} tensors, "
+             f"skipped {len(report['skipped'])}"]
+    by_reason: dict[str, list[str]] = {}
+    for name, reason in report["skipped"]:
+        by_reason.setdefault(str(reason), []).append(name)
+    groups = [(f"skipped ({reason})", names) for reason, names in by_reason.items()]
+    groups += [(k, list(v)) for k, v in report.items() if k not in ("copied", "skipped")]
+    lines += [f"  {what}: {len(names)}: {', '.join(map(str, names[:3]))}{' ...' if len(names) > 3 else ''}"
+              for what, names in groups]
+    return "\n".join(lines)
