@@ -72,7 +72,9 @@ from tqdm import tqdm
 
 import augment
 import data
+import backbone
 import launch
+from model import count_params, flag_bool, use_bf16
 from teacher import LABELS, LabelStore, flip_label, label_frames, make_teacher
 
 TRAIN_PROMPT = ("Identify the physical object that the instruction asks the robot to manipulate. "
@@ -178,8 +180,6 @@ PRESETS = {
 
 def parse_config(argv=None) -> tuple[CSDConfig, dict]:
     """Flat flags from CSDConfig's fields; the preset fills the fields not given on the command line."""
-    from backbone import TINY_GEOMETRIES
-    from model import flag_bool
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     for f in dataclasses.fields(CSDConfig):
         # a bool flag alone means true (`--resume`); `--flag 0` / `--flag false` turns a default-on flag off
@@ -188,7 +188,7 @@ def parse_config(argv=None) -> tuple[CSDConfig, dict]:
     given = vars(p.parse_args(argv))
     preset = given.get("preset", "auto")
     if preset == "auto":
-        preset = "tiny" if given.get("vlm", "tiny") in TINY_GEOMETRIES else "paper"
+        preset = "tiny" if given.get("vlm", "tiny") in backbone.TINY_GEOMETRIES else "paper"
     if preset not in PRESETS:
         raise SystemExit(f"--preset {preset}: expected auto or one of {', '.join(PRESETS)}")
     changed = {k: v for k, v in PRESETS[preset].items() if k not in given and v != getattr(CSDConfig, k)}
@@ -362,7 +362,6 @@ def lr_at(step: int, cfg: CSDConfig) -> float:
 def load_student(name: str, image_size: int, seed: int, corpus=()):
     """(vlm, processor) from backbone.load_vlm: "tiny" (seeded random init; its tokenizer also learns `corpus`, the
     prompts and instructions, so they cost fewer tokens), a hub id or a CSD checkpoint (its own tokenizer)."""
-    import backbone
     torch.manual_seed(seed)
     try:
         vlm, proc = backbone.load_vlm(name, image_size or None, extra_corpus=tuple(corpus)) if name in \
@@ -383,7 +382,6 @@ def set_trainable(vlm, freeze_vision: bool) -> tuple[int, int]:
     vision = vlm.model.vision_model
     for p in vision.parameters():
         p.requires_grad_(not freeze_vision)
-    from model import count_params
     return count_params(vlm)
 
 
@@ -529,7 +527,6 @@ def train(cfg: CSDConfig) -> Path:
         vlm, device_ids=[device.index] if device.type == "cuda" else None)
     labels = [lab for _, lab in items]
     weights = torch.as_tensor(sampling_weights(labels), dtype=torch.float64)
-    from model import use_bf16
     bf16 = use_bf16(cfg.dtype, device, cfg.preset == "paper")
     if rank == 0:
         print(f"csd: {len(items)} training frames {dict(Counter(labels))}, {len(held)} held-out; "
