@@ -8,8 +8,10 @@ Implements Method §Stage 2 and App. A.2 of the paper, with the transfer of App.
   L     = lambda_FM * L_FM + lambda_KL(step) * L_KL,  lambda_KL linear from 0 over the first
           kl_warmup_steps (10,000 at paper scale), lambda_FM = 1.
 Everything (vision, language, expert, CVAE) trains end to end. At inference z = 0, so the
-held-out flow loss is logged with the posterior z and with z = 0 (the "z = 0 gap"): a decoder
-that leans on z shows a gap, a collapsed latent shows none and a KL near 0.
+held-out flow loss is logged with the posterior z, with z = 0 (the "z = 0 gap") and with a prior
+sample: a decoder that leans on z shows both gaps; a collapsed latent shows a KL near 0 and no prior
+gap, and may still show a z = 0 gap (z = 0 is not a norm its decoder saw in training: measured
++11 % at KL 0.000 on the spatial100_aim4 XS-VLA run, EXPERIMENTS.md).
 
     python lfm.py --init csd.ckpt                        # embedded default (tiny) -> lfm.ckpt/
     python lfm.py --init none --out lfm_only.ckpt        # "LFM only": vanilla backbone

@@ -155,7 +155,21 @@ CLAIMS = (
     (sum((new_layouts(f"spatial100_aim4_6k_tiny64wcsd{s}") for s in ("", "_s1")), ()),
      sum((new_layouts(f"spatial100_aim4_6k_tiny64wvanilla{s}") for s in ("", "_s1")), ()), "CSD without LFM (same "
      "64-token wide geometry), two training seeds a side pooled, spatial suite, new layouts 0-39", "Spatial",
-     ("csd_only", "vanilla")))
+     ("csd_only", "vanilla")),
+    # XS-VLA on the same setup: the CSD seed-0 run with the latent on (same student, recording, schedule, seed)
+    ("spatial100_aim4_6k_tiny64wxsvla_train_layouts", "spatial100_aim4_6k_tiny64wcsd_train_layouts", "LFM with CSD "
+     "(the CSD seed-0 run with the latent on), off-centre grasps, spatial suite, its training layouts", "Spatial",
+     ("xsvla", "csd_only")),
+    (new_layouts("spatial100_aim4_6k_tiny64wxsvla"), new_layouts("spatial100_aim4_6k_tiny64wcsd"), "LFM with CSD "
+     "(the CSD seed-0 run with the latent on), off-centre grasps, spatial suite, new layouts 0-39 pooled", "Spatial",
+     ("xsvla", "csd_only")),
+    (new_layouts("spatial100_aim4_6k_tiny64wxsvla"),
+     sum((new_layouts(f"spatial100_aim4_6k_tiny64wcsd{s}") for s in ("", "_s1")), ()), "LFM with CSD (one seed) vs "
+     "the two CSD seeds pooled, off-centre grasps, spatial suite, new layouts 0-39", "Spatial", ("xsvla", "csd_only")),
+    (new_layouts("spatial100_aim4_6k_tiny64wxsvla"),
+     sum((new_layouts(f"spatial100_aim4_6k_tiny64wvanilla{s}") for s in ("", "_s1")), ()), "XS-VLA (CSD + LFM, one "
+     "seed) vs the two no-CSD, no-latent seeds pooled, off-centre grasps, spatial suite, new layouts 0-39", "Spatial",
+     ("xsvla", "vanilla")))
 _SCORE = {"n": int, "correct": int, "micro": NUM, "macro": NUM, "per_class": {str: {"n": int, "correct": int}}}
 CSD_SCHEMA = {"checkpoint": str, "manifests": {str: {"n": int, "majority_label": str, "model": _SCORE,
                                                       "majority": _SCORE, "untrained": _SCORE}}}
