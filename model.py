@@ -441,11 +441,16 @@ class XSVLA(nn.Module):
         return loss, metrics
 
     @torch.no_grad()
-    def sample_actions(self, batch: dict, noise=None, num_steps: int | None = None, cache_prefix: bool = True):
-        """Deployment: CVAE bypassed, z = 0; prefix encoded once (cache_prefix) and Euler from tau = 0 to 1."""
+    def sample_actions(self, batch: dict, noise=None, num_steps: int | None = None, cache_prefix: bool = True,
+                       z=None):
+        """Deployment: CVAE bypassed, z = 0 (§Stage 2); prefix encoded once (cache_prefix) and Euler from tau = 0
+        to 1. `z` (B, latent_dim) replaces the zeros for analysis only (sim_eval.py --latent prior)."""
         B = batch["state"].shape[0]
         dev = batch["state"].device
-        z = torch.zeros(B, self.cfg.latent_dim, device=dev) if self.cfg.use_latent else None
+        if z is not None and not self.cfg.use_latent:
+            raise ValueError("sample_actions: z given to a policy with use_latent=False (no z token)")
+        if self.cfg.use_latent and z is None:
+            z = torch.zeros(B, self.cfg.latent_dim, device=dev)
         x0 = torch.randn(B, self.cfg.chunk_size, self.cfg.action_dim, device=dev) if noise is None else noise
         prefix = self.encode_prefix(batch, z) if cache_prefix else None
 

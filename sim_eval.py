@@ -9,7 +9,9 @@ Protocol (choices where the paper is silent, with their source):
 - Episode e of task t uses fixed init state (seed + e) % 50 of that task (LIBERO ships 50 per task; the tabletop
   suite has tabletop.NUM_INIT_STATES = 50) and seed SeedSequence(seed, crc32(suite), t, e) for the flow noise,
   the random actions and the expert's style (seed % 3) and jitter.
-- The policy is put in eval mode once. Each call to sample_actions yields a chunk (z = 0, Euler over tau); the
+- The policy is put in eval mode once. Each call to sample_actions yields a chunk (z = 0, Euler over tau;
+  `--latent prior` draws z ~ N(0, I) per chunk instead, after the chunk's noise, from the episode's generator: not
+  the paper's rule, a check of whether z = 0 itself costs a collapsed-latent policy anything); the
   first n_action_steps actions are unnormalised with the checkpoint's stats, clipped to [-1, 1] and executed from
   an action queue that is cleared at every episode start (SmolVLA's select_action queue). `--binary_gripper`
   executes the gripper command's sign instead, as OpenVLA's LIBERO evaluation does (off by default: SmolVLA's
@@ -102,6 +104,7 @@ class EvalConfig:
     n_action_steps: int = 0  # actions executed per predicted chunk (0: the checkpoint's)
     num_steps: int = 0  # Euler steps per chunk (0: the checkpoint's)
     binary_gripper: bool = False  # execute the gripper command's sign (+1 close, -1 open; OpenVLA's LIBERO eval)
+    latent: str = "zero"  # z at inference: zero (the paper) | prior (z ~ N(0, I) per chunk: a collapsed-latent check)
     max_steps: int = 0  # cap on the per-episode steps below the suite limit (0: suite limit; for smoke runs)
     render_size: int = 0  # simulator camera resolution (0: suite default, tabletop 128, LIBERO 256)
     settle_steps: int = 10  # LIBERO no-op steps before the policy acts (LIBERO's evaluation convention)
@@ -126,6 +129,8 @@ class EvalConfig:
                 raise SystemExit(f"--{name} must be >= 0, got {getattr(self, name)}")
         if self.demo_layouts and not self.suite.startswith("tabletop"):
             raise SystemExit("--demo_layouts: recorded layouts exist for tabletop_* suites only")
+        if self.latent not in ("zero", "prior"):
+            raise SystemExit(f"--latent {self.latent!r}: expected zero or prior")
         if self.device not in ("auto", "cpu", "cuda"):
             raise SystemExit(f"--device {self.device!r}: expected auto, cpu or cuda")
 
@@ -207,8 +212,11 @@ def load_checkpoint(path: str, device: str):
 class ModelPolicy:
     """XS-VLA closed-loop wrapper: obs -> batch -> sample_actions -> unnormalise -> clip -> action queue."""
     def __init__(self, policy, n_action_steps: int = 0, num_steps: int = 0, device: str = "cpu",
-                 binary_gripper: bool = False):
+                 binary_gripper: bool = False, latent: str = "zero"):
         self.policy, self.cfg, self.device, self.binary_gripper = policy, policy.cfg, device, binary_gripper
+        if latent == "prior" and not self.cfg.use_latent:
+            raise SystemExit("--latent prior: this checkpoint has no latent (trained with --no_latent)")
+        self.latent = latent
         self.n_action_steps = n_action_steps or self.cfg.n_action_steps
         if not 1 <= self.n_action_steps <= self.cfg.chunk_size:
             raise SystemExit(f"--n_action_steps {self.n_action_steps}: must be in [1, chunk_size={self.cfg.chunk_size}]")
@@ -237,8 +245,10 @@ class ModelPolicy:
     def act(self, obs: dict, env) -> np.ndarray:
         if not self.queue:
             noise = torch.randn((1, self.cfg.chunk_size, self.cfg.action_dim), generator=self.gen)
+            z = torch.randn((1, self.cfg.latent_dim), generator=self.gen).to(self.device) \
+                if self.latent == "prior" else None  # None: the paper's z = 0
             chunk = self.policy.sample_actions(self.batch(obs), noise=noise.to(self.device),
-                                               num_steps=self.num_steps)  # (1, chunk, action_dim)
+                                               num_steps=self.num_steps, z=z)  # (1, chunk, action_dim)
             chunk = self.norm.unnormalize(data.ACTION_KEY, chunk[0].float().cpu()).clamp(-1.0, 1.0)
             if self.binary_gripper:  # a command between -1 and 1 half-opens the fingers; its sign decides instead
                 chunk[:, -1] = torch.where(chunk[:, -1] > 0, 1.0, -1.0)
@@ -253,7 +263,7 @@ def build_policy(cfg: EvalConfig):
     if device == "cuda" and "LOCAL_RANK" in os.environ:  # torchrun: one GPU per rank
         device = f"cuda:{int(os.environ['LOCAL_RANK']) % torch.cuda.device_count()}"
     return ModelPolicy(load_checkpoint(cfg.ckpt, device), cfg.n_action_steps, cfg.num_steps, device,
-                       cfg.binary_gripper)
+                       cfg.binary_gripper, cfg.latent)
 
 
 # ----------------------------------------------------------------------------- episodes

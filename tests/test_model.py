@@ -76,6 +76,18 @@ def test_inference_bypasses_cvae_and_uses_z_zero(policy):
     assert len(seen) >= 1 and all(torch.equal(z, torch.zeros_like(z)) for z in seen)
 
 
+def test_sample_actions_z_defaults_to_zero_and_is_used(policy):
+    batch, noise = make_batch(policy), torch.randn(2, policy.cfg.chunk_size, policy.cfg.action_dim)
+    default = policy.sample_actions(batch, noise=noise, num_steps=2)
+    zeros = torch.zeros(2, policy.cfg.latent_dim)
+    assert torch.equal(default, policy.sample_actions(batch, noise=noise, num_steps=2, z=zeros))
+    other = policy.sample_actions(batch, noise=noise, num_steps=2, z=torch.randn(2, policy.cfg.latent_dim) * 3)
+    assert not torch.allclose(default, other)  # the z token reaches the expert
+    blind = M.XSVLA(M.XSVLAConfig.preset("tiny", use_latent=False, **SMALL))
+    with pytest.raises(ValueError, match="use_latent=False"):
+        blind.sample_actions(make_batch(blind), num_steps=1, z=zeros)
+
+
 def test_cached_prefix_equals_recomputed_prefix(policy):
     batch, noise = make_batch(policy), torch.randn(2, policy.cfg.chunk_size, policy.cfg.action_dim)
     cached = policy.sample_actions(batch, noise=noise)

@@ -125,9 +125,9 @@ def test_model_wrapper_batch_queue_and_clipping(tiny_ckpt, monkeypatch):
     assert not policy.training
     calls, real = [], policy.sample_actions
 
-    def spy(batch, noise=None, num_steps=None):
-        calls.append((batch, noise))
-        return real(batch, noise=noise, num_steps=num_steps) * 0 + torch.linspace(-3, 3, 7)  # normalised chunk
+    def spy(batch, noise=None, num_steps=None, z=None):
+        calls.append((batch, noise, z))
+        return real(batch, noise=noise, num_steps=num_steps, z=z) * 0 + torch.linspace(-3, 3, 7)  # normalised chunk
     monkeypatch.setattr(policy, "sample_actions", spy)
     env = tabletop.make_env("tabletop_spatial", 2)
     obs, _ = env.reset(options={"init_state": 0})
@@ -142,13 +142,26 @@ def test_model_wrapper_batch_queue_and_clipping(tiny_ckpt, monkeypatch):
     wrapper.reset(env, seed=11)
     wrapper.act(obs, env)
     assert len(calls) == 4 and torch.equal(calls[3][1], calls[0][1])  # queue cleared, noise reproducible
+    assert all(c[2] is None for c in calls)  # the paper's z = 0 (sample_actions' default)
+    prior = sim_eval.ModelPolicy(policy, n_action_steps=5, latent="prior")
+    for _ in range(2):
+        prior.reset(env, seed=11)
+        prior.act(obs, env)
+    (_, n1, z1), (_, n2, z2) = calls[-2:]
+    assert z1.shape == (1, policy.cfg.latent_dim) and torch.equal(z1, z2) and z1.abs().sum() > 0  # per episode seed
+    assert torch.equal(n1, calls[0][1])  # the chunk noise is drawn first, as with z = 0
+    import model
+    blind = model.XSVLA(model.XSVLAConfig.preset("tiny", use_latent=False))
+    with pytest.raises(SystemExit, match="--latent prior: this checkpoint has no latent"):
+        sim_eval.ModelPolicy(blind, latent="prior")
     binary = sim_eval.ModelPolicy(policy, n_action_steps=5, binary_gripper=True)
     binary.reset(env, seed=11)
     got = binary.act(obs, env)
     np.testing.assert_allclose(got[:-1], acts[0][:-1], atol=1e-6)  # the arm's commands untouched
     assert acts[0][-1] == pytest.approx(1.0) and got[-1] == 1.0  # clipped +1.5 -> +1 either way
     monkeypatch.setattr(policy, "sample_actions", 
-                        lambda batch, noise=None, num_steps=None: torch.full((1, policy.cfg.chunk_size, 7), -0.1))
+                        lambda batch, noise=None, num_steps=None, z=None: torch.full((1, policy.cfg.chunk_size, 7),
+                                                                                     -0.1))
     binary.reset(env, seed=11)
     continuous = sim_eval.ModelPolicy(policy, n_action_steps=5)
     continuous.reset(env, seed=11)
@@ -212,6 +225,8 @@ def test_wilson_interval_and_clear_errors(tmp_path):
         sim_eval.main(["--policy", "random", "--suite", "tabletop_goal", "--tasks", "12"])
     with pytest.raises(SystemExit, match="task ids must be in"):
         sim_eval.main(["--policy", "random", "--suite", "tabletop_goal", "--tasks", "1,x"])
+    with pytest.raises(SystemExit, match="--latent 'mean': expected zero or prior"):
+        sim_eval.main(["--latent", "mean"])
 
 
 def test_missing_libero_is_one_clear_message(monkeypatch):
