@@ -36,7 +36,10 @@ Choices:
   rate whenever every suite has the same number of episodes, as the protocol gives. Steps/episode are pooled too.
 - Failures are pooled over the suites, as fractions of the failed episodes: tabletop.failure_reason()'s
   wrong_object / nothing_grasped / dropped, and "other" for the rest (other, timeout, sim_error, nonfinite_state).
-- The claim lines compare two rows' averages and say whether their 95 % intervals overlap (no test is run).
+- The claim lines (claims.CLAIMS) compare two rows' success and say whether their 95 % intervals overlap; where both
+  sides ran the same episodes (file by file: suite, task, episode seed, init state) they add the episodes won by
+  one side only and the exact two-sided McNemar p-value on them. Pooled files count as one sample either way, so
+  neither figure holds the seed-to-seed spread of training.
 - Paper numbers (PAPER_LIBERO, csd_report.PAPER_CSD) are LIBERO and Qwen3-VL-4B labels: a different benchmark and teacher.
 
 Run:
@@ -49,12 +52,14 @@ import argparse
 import dataclasses
 import inspect
 import json
+import math
 import os
 import re
 import statistics
 from dataclasses import dataclass
 from pathlib import Path
 
+from claims import CLAIMS
 from csd_report import code, csd_md, pct, readme_detail, table
 from sim_results import GRASP_STAGES, NUM, REACHED, check_schema, validate_results, wilson
 
@@ -77,99 +82,6 @@ PAPER_LIBERO = {  # variant: (paper's name, Spatial, Object, Goal, Long, Avg, st
     "xsvla": ("XS-VLA", 93.0, 91.0, 88.0, 89.0, 90.3, 172.54)}
 
 
-def new_layouts(stem: str) -> tuple[str, ...]:
-    """One policy's files on init states 0-9, 10-19 (--seed 10) and 20-39 (--seed 20), pooled in a claim."""
-    return stem, f"{stem}_seed10", f"{stem}_seed20"
-
-
-# (row a, row b, what a - b measures, column compared, the paper's pair of PAPER_LIBERO rows or None); a row is a
-# stem under results/sim/ or a tuple of stems pooled (claim_side)
-CLAIMS = (
-    ("csd_only", "vanilla", "CSD without LFM", "Avg", ("csd_only", "vanilla")),
-    ("xsvla", "lfm_only", "CSD with LFM", "Avg", ("xsvla", "lfm_only")),
-    ("xsvla", "image_only", "spatial labels vs image-only pretraining", "Avg", ("xsvla", "image_only")),
-    ("lfm_only", "vanilla", "LFM without CSD", "Avg", ("lfm_only", "vanilla")),
-    ("xsvla", "csd_only", "LFM with CSD", "Avg", ("xsvla", "csd_only")),
-    # the named budgets: --budget 1h (5,000 steps) and 3h (16,000 steps)
-    ("csd_only_1h", "vanilla_1h", "CSD without LFM, --budget 1h", "Avg", ("csd_only", "vanilla")),
-    ("csd_only_3h", "vanilla_3h", "CSD without LFM, --budget 3h", "Avg", ("csd_only", "vanilla")),
-    ("xsvla_3h", "csd_only_3h", "LFM with CSD, --budget 3h", "Avg", ("xsvla", "csd_only")),
-    # the spatial suite alone, 100 demonstrations, 6,000 steps, nothing held out (EXPERIMENTS.md)
-    ("spatial100_6k_train_layouts", "spatial100_6k_vanilla_train_layouts",
-     "CSD without LFM, spatial suite, its training layouts", "Spatial", ("csd_only", "vanilla")),
-    ("spatial100_6k", "spatial100_6k_vanilla", "CSD without LFM, spatial suite, new layouts", "Spatial",
-     ("csd_only", "vanilla")),
-    ("spatial100_6k_latent_train_layouts", "spatial100_6k_train_layouts",
-     "LFM with CSD, spatial suite, its training layouts", "Spatial", ("xsvla", "csd_only")),
-    # the same with 64 image tokens per camera and the 69.6 % student csd_tiny64_12k.ckpt
-    ("spatial100_6k_tiny64csd_train_layouts", "spatial100_6k_tiny64_vanilla_train_layouts",
-     "CSD without LFM, spatial suite, 64 image tokens, its training layouts", "Spatial", ("csd_only", "vanilla")),
-    ("spatial100_6k_tiny64csd", "spatial100_6k_tiny64_vanilla", "CSD without LFM, spatial suite, 64 image tokens, "
-     "new layouts", "Spatial", ("csd_only", "vanilla")),
-    # the demonstrations themselves: operators whose grasps land up to 4 cm off centre (record.py --grasp_jitter)
-    ("spatial100_aim4_6k_vanilla_train_layouts", "spatial100_6k_vanilla_r2_train_layouts",
-     "off-centre grasps in the demonstrations, spatial suite, its training layouts", "Spatial", None),
-    ("spatial100_aim4_6k_vanilla", "spatial100_6k_vanilla_r2", "off-centre grasps in the demonstrations, spatial "
-     "suite, new layouts", "Spatial", None),
-    # CSD on the off-centre recording: the 66.2 % wide 64-token student against no CSD (16 tokens: two changes)
-    ("spatial100_aim4_6k_tiny64wcsd_train_layouts", "spatial100_aim4_6k_vanilla_train_layouts",
-     "CSD without LFM (64-token wide student vs none at 16 tokens), off-centre grasps, spatial suite, its training "
-     "layouts", "Spatial", ("csd_only", "vanilla")),
-    ("spatial100_aim4_6k_tiny64wcsd", "spatial100_aim4_6k_vanilla", "CSD without LFM (64-token wide student vs "
-     "none at 16 tokens), off-centre grasps, spatial suite, new layouts", "Spatial", ("csd_only", "vanilla")),
-    # the clean pair: the same 64-token wide geometry without CSD, same schedule, stopped at the same step (5,239)
-    ("spatial100_aim4_6k_tiny64wcsd_train_layouts", "spatial100_aim4_6k_tiny64wvanilla_train_layouts",
-     "CSD without LFM (same 64-token wide geometry), off-centre grasps, spatial suite, its training layouts",
-     "Spatial", ("csd_only", "vanilla")),
-    ("spatial100_aim4_6k_tiny64wcsd", "spatial100_aim4_6k_tiny64wvanilla", "CSD without LFM (same 64-token wide "
-     "geometry), off-centre grasps, spatial suite, new layouts", "Spatial", ("csd_only", "vanilla")),
-    ("spatial100_aim4_6k_tiny64wcsd_seed10", "spatial100_aim4_6k_tiny64wvanilla_seed10", "CSD without LFM (same "
-     "64-token wide geometry), off-centre grasps, spatial suite, new layouts 10-19 of each task (--seed 10)",
-     "Spatial", ("csd_only", "vanilla")),
-    ("spatial100_aim4_6k_tiny64wcsd_seed20", "spatial100_aim4_6k_tiny64wvanilla_seed20", "CSD without LFM (same "
-     "64-token wide geometry), off-centre grasps, spatial suite, new layouts 20-39 of each task (--seed 20)",
-     "Spatial", ("csd_only", "vanilla")),
-    (new_layouts("spatial100_aim4_6k_tiny64wcsd"), new_layouts("spatial100_aim4_6k_tiny64wvanilla"), "CSD without "
-     "LFM (same 64-token wide geometry), off-centre grasps, spatial suite, new layouts 0-39 of each task pooled",
-     "Spatial", ("csd_only", "vanilla")),
-    # a second training seed of the no-CSD side (lfm.py --seed 1: another random init and data order)
-    ("spatial100_aim4_6k_tiny64wvanilla_s1_train_layouts", "spatial100_aim4_6k_tiny64wvanilla_train_layouts",
-     "run to run: the same no-CSD recipe trained with --seed 1 vs seed 0, spatial suite, its training layouts",
-     "Spatial", None),
-    ("spatial100_aim4_6k_tiny64wcsd_train_layouts", "spatial100_aim4_6k_tiny64wvanilla_s1_train_layouts",
-     "CSD without LFM (same 64-token wide geometry) vs the no-CSD seed-1 run, spatial suite, its training layouts",
-     "Spatial", ("csd_only", "vanilla")),
-    (new_layouts("spatial100_aim4_6k_tiny64wcsd"), new_layouts("spatial100_aim4_6k_tiny64wvanilla_s1"), "CSD "
-     "without LFM (same 64-token wide geometry) vs the no-CSD seed-1 run, spatial suite, new layouts 0-39 pooled",
-     "Spatial", ("csd_only", "vanilla")),
-    # a second seed of the CSD side (csd.py --seed 1 student, lfm.py --seed 1), and both seeds of each side pooled
-    ("spatial100_aim4_6k_tiny64wcsd_s1_train_layouts", "spatial100_aim4_6k_tiny64wcsd_train_layouts",
-     "run to run: the CSD recipe with seed 1 in both stages vs seed 0, spatial suite, its training layouts",
-     "Spatial", None),
-    (new_layouts("spatial100_aim4_6k_tiny64wcsd_s1"), new_layouts("spatial100_aim4_6k_tiny64wcsd"), "run to run: "
-     "the CSD recipe with seed 1 in both stages vs seed 0, spatial suite, new layouts 0-39 pooled", "Spatial", None),
-    (tuple(f"spatial100_aim4_6k_tiny64wcsd{s}_train_layouts" for s in ("", "_s1")),
-     tuple(f"spatial100_aim4_6k_tiny64wvanilla{s}_train_layouts" for s in ("", "_s1")), "CSD without LFM (same "
-     "64-token wide geometry), two training seeds a side pooled, spatial suite, its training layouts", "Spatial",
-     ("csd_only", "vanilla")),
-    (sum((new_layouts(f"spatial100_aim4_6k_tiny64wcsd{s}") for s in ("", "_s1")), ()),
-     sum((new_layouts(f"spatial100_aim4_6k_tiny64wvanilla{s}") for s in ("", "_s1")), ()), "CSD without LFM (same "
-     "64-token wide geometry), two training seeds a side pooled, spatial suite, new layouts 0-39", "Spatial",
-     ("csd_only", "vanilla")),
-    # XS-VLA on the same setup: the CSD seed-0 run with the latent on (same student, recording, schedule, seed)
-    ("spatial100_aim4_6k_tiny64wxsvla_train_layouts", "spatial100_aim4_6k_tiny64wcsd_train_layouts", "LFM with CSD "
-     "(the CSD seed-0 run with the latent on), off-centre grasps, spatial suite, its training layouts", "Spatial",
-     ("xsvla", "csd_only")),
-    (new_layouts("spatial100_aim4_6k_tiny64wxsvla"), new_layouts("spatial100_aim4_6k_tiny64wcsd"), "LFM with CSD "
-     "(the CSD seed-0 run with the latent on), off-centre grasps, spatial suite, new layouts 0-39 pooled", "Spatial",
-     ("xsvla", "csd_only")),
-    (new_layouts("spatial100_aim4_6k_tiny64wxsvla"),
-     sum((new_layouts(f"spatial100_aim4_6k_tiny64wcsd{s}") for s in ("", "_s1")), ()), "LFM with CSD (one seed) vs "
-     "the two CSD seeds pooled, off-centre grasps, spatial suite, new layouts 0-39", "Spatial", ("xsvla", "csd_only")),
-    (new_layouts("spatial100_aim4_6k_tiny64wxsvla"),
-     sum((new_layouts(f"spatial100_aim4_6k_tiny64wvanilla{s}") for s in ("", "_s1")), ()), "XS-VLA (CSD + LFM, one "
-     "seed) vs the two no-CSD, no-latent seeds pooled, off-centre grasps, spatial suite, new layouts 0-39", "Spatial",
-     ("xsvla", "vanilla")))
 _SCORE = {"n": int, "correct": int, "micro": NUM, "macro": NUM, "per_class": {str: {"n": int, "correct": int}}}
 CSD_SCHEMA = {"checkpoint": str, "manifests": {str: {"n": int, "majority_label": str, "model": _SCORE,
                                                       "majority": _SCORE, "untrained": _SCORE}}}
@@ -389,6 +301,22 @@ def claim_side(files: dict[str, dict], side: str | tuple[str, ...], col: str) ->
     return f"({' + '.join(side)})", r, f"{cell(r)} ({k} of {n})"
 
 
+def outcomes(files: dict[str, dict], side: str | tuple[str, ...], col: str) -> dict | None:
+    """Each episode's success keyed by (file's place in the side, suite, task, episode seed, init state), to pair two
+    sides evaluated on the same episodes; None where a file is missing."""
+    stems = (side,) if isinstance(side, str) else side
+    if any(s not in files for s in stems):
+        return None
+    return {(i, c, t["task_id"], ep["seed"], ep["init_state"]): bool(ep["success"]) for i, s in enumerate(stems)
+            for c, v in columns(files[s]).items() if col in ("Avg", c) for t in v["tasks"] for ep in t["results"]}
+
+
+def mcnemar(b: int, c: int) -> float:
+    """Exact two-sided McNemar p-value: the discordant pairs b, c against Binomial(b + c, 1/2)."""
+    n = b + c
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(min(b, c) + 1)) / 2 ** n) if n else 1.0
+
+
 def claims_md(runs: list[Run]) -> list[str]:
     files = {r.stem: r.d for r in runs if r.d}
     lines = []
@@ -402,6 +330,11 @@ def claims_md(runs: list[Run]) -> list[str]:
         (pa, la, ha), (pb, lb, hb) = ra, rb
         overlap = "intervals overlap" if la <= hb and lb <= ha else "intervals disjoint"
         where = "average" if col == "Avg" else col
+        oa, ob = outcomes(files, a, col), outcomes(files, b, col)
+        if oa and oa.keys() == ob.keys():  # the same episodes: the discordant pairs say more than two intervals
+            only_a, only_b = sum(oa[k] and not ob[k] for k in oa), sum(ob[k] and not oa[k] for k in oa)
+            overlap += f"; paired: {only_a} vs {only_b} episodes won by one side only, McNemar p = " \
+                       f"{mcnemar(only_a, only_b):.2g}"
         lines.append(f"- {what} ({na} - {nb}): {100 * (pa - pb):+.1f} points {where}, "
                      f"{ca} vs {cb}, {overlap} ({paper})")
     bar = [r.stem for r in runs if r.d and r.d["config"]["checkpoint"] and "Avg" in rates(r.d)

@@ -102,13 +102,19 @@ def test_one_suite_claim_compares_that_suite(tree):
     write(tree / "results/sim/spatial100_6k_vanilla.json", sim_json({"tabletop_spatial": 1}, TRAIN))
     md = results.main(["--results", str(tree / "results"), "--readme", ""])
     assert ("- CSD without LFM, spatial suite, new layouts (spatial100_6k - spatial100_6k_vanilla): +20.0 points "
-            "Spatial, 30 [11, 60] vs 10 [2, 40], intervals overlap (paper, LIBERO: +6.0 average)") in md
+            "Spatial, 30 [11, 60] vs 10 [2, 40], intervals overlap; paired: 2 vs 0 episodes won by one side only, McNemar "
+            "p = 0.5 (paper, LIBERO: +6.0 average)") in md
     assert "its training layouts (spatial100_6k_train_layouts - spatial100_6k_vanilla_train_layouts): not run" in md
     write(tree / "results/sim/spatial100_aim4_6k_vanilla.json", sim_json({"tabletop_spatial": 2}, TRAIN))
     write(tree / "results/sim/spatial100_6k_vanilla_r2.json", sim_json({"tabletop_spatial": 1}, TRAIN))
     md = results.main(["--results", str(tree / "results"), "--readme", ""])  # a comparison the paper does not make
     assert ("new layouts (spatial100_aim4_6k_vanilla - spatial100_6k_vanilla_r2): +10.0 points Spatial, 20 [6, 51] "
-            "vs 10 [2, 40], intervals overlap (not measured in the paper)") in md
+            "vs 10 [2, 40], intervals overlap; paired: 1 vs 0 episodes won by one side only, McNemar p = 1 (not "
+            "measured in the paper)") in md
+    write(tree / "results/sim/spatial100_6k_vanilla_r2.json", sim_json({"tabletop_spatial": 2}, TRAIN, n=20))
+    md = results.main(["--results", str(tree / "results"), "--readme", ""])  # other episodes: no pairing
+    assert ("new layouts (spatial100_aim4_6k_vanilla - spatial100_6k_vanilla_r2): +10.0 points Spatial, 20 [6, 51] "
+            "vs 10 [3, 30], intervals overlap (not measured in the paper)") in md
 
 
 def test_pooled_claim_adds_up_the_episodes_of_each_file(tree):
@@ -120,8 +126,11 @@ def test_pooled_claim_adds_up_the_episodes_of_each_file(tree):
     pooled = next(line for line in md.splitlines() if "new layouts 0-39 of each task pooled" in line)
     assert f"({stem} + {stem}_seed10 + {stem}_seed20) - ({base} + {base}_seed10 + {base}_seed20)" in pooled
     # 6 of 30 against 1 of 30, Wilson on the sums (not the mean of three files' rates or intervals)
-    assert pooled.endswith("+16.7 points Spatial, 20 [10, 37] (6 of 30) vs 3 [1, 17] (1 of 30), intervals overlap "
-                           "(paper, LIBERO: +6.0 average)")
+    assert pooled.endswith("+16.7 points Spatial, 20 [10, 37] (6 of 30) vs 3 [1, 17] (1 of 30), intervals overlap; "
+                           "paired: 5 vs 0 episodes won by one side only, McNemar p = 0.062 (paper, LIBERO: +6.0 "
+                           "average)")
+    assert results.mcnemar(17, 7) == pytest.approx(0.06391, abs=1e-5) and results.mcnemar(0, 0) == 1.0
+    assert results.mcnemar(3, 3) == 1.0 and results.mcnemar(0, 7) == pytest.approx(2 / 128)
     (tree / f"results/sim/{base}_seed20.json").unlink()  # one file missing: the pooled side is not run
     md = results.main(["--results", str(tree / "results"), "--readme", ""])
     pooled = next(line for line in md.splitlines() if "new layouts 0-39 of each task pooled" in line)

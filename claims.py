@@ -1,0 +1,107 @@
+"""The comparisons results.py prints as claim lines, one per question the write-up (EXPERIMENTS.md) argues.
+
+Each is (row a, row b, what a - b measures, the column compared, the paper's pair of results.PAPER_LIBERO rows or
+None where the paper makes no such comparison). A row is a file stem under results/sim/ or a tuple of stems pooled
+(results.claim_side). results.py prints a - b in points with both 95 % intervals and, where the two sides ran the
+same episodes, the paired count and McNemar test.
+"""
+
+
+def new_layouts(stem: str) -> tuple[str, ...]:
+    """One policy's files on init states 0-9, 10-19 (--seed 10) and 20-39 (--seed 20), pooled in a claim."""
+    return stem, f"{stem}_seed10", f"{stem}_seed20"
+
+
+CLAIMS = (
+    ("csd_only", "vanilla", "CSD without LFM", "Avg", ("csd_only", "vanilla")),
+    ("xsvla", "lfm_only", "CSD with LFM", "Avg", ("xsvla", "lfm_only")),
+    ("xsvla", "image_only", "spatial labels vs image-only pretraining", "Avg", ("xsvla", "image_only")),
+    ("lfm_only", "vanilla", "LFM without CSD", "Avg", ("lfm_only", "vanilla")),
+    ("xsvla", "csd_only", "LFM with CSD", "Avg", ("xsvla", "csd_only")),
+    # the named budgets: --budget 1h (5,000 steps) and 3h (16,000 steps)
+    ("csd_only_1h", "vanilla_1h", "CSD without LFM, --budget 1h", "Avg", ("csd_only", "vanilla")),
+    ("csd_only_3h", "vanilla_3h", "CSD without LFM, --budget 3h", "Avg", ("csd_only", "vanilla")),
+    ("xsvla_3h", "csd_only_3h", "LFM with CSD, --budget 3h", "Avg", ("xsvla", "csd_only")),
+    # the spatial suite alone, 100 demonstrations, 6,000 steps, nothing held out (EXPERIMENTS.md)
+    ("spatial100_6k_train_layouts", "spatial100_6k_vanilla_train_layouts",
+     "CSD without LFM, spatial suite, its training layouts", "Spatial", ("csd_only", "vanilla")),
+    ("spatial100_6k", "spatial100_6k_vanilla", "CSD without LFM, spatial suite, new layouts", "Spatial",
+     ("csd_only", "vanilla")),
+    ("spatial100_6k_latent_train_layouts", "spatial100_6k_train_layouts",
+     "LFM with CSD, spatial suite, its training layouts", "Spatial", ("xsvla", "csd_only")),
+    # the same with 64 image tokens per camera and the 69.6 % student csd_tiny64_12k.ckpt
+    ("spatial100_6k_tiny64csd_train_layouts", "spatial100_6k_tiny64_vanilla_train_layouts",
+     "CSD without LFM, spatial suite, 64 image tokens, its training layouts", "Spatial", ("csd_only", "vanilla")),
+    ("spatial100_6k_tiny64csd", "spatial100_6k_tiny64_vanilla", "CSD without LFM, spatial suite, 64 image tokens, "
+     "new layouts", "Spatial", ("csd_only", "vanilla")),
+    # the demonstrations themselves: operators whose grasps land up to 4 cm off centre (record.py --grasp_jitter)
+    ("spatial100_aim4_6k_vanilla_train_layouts", "spatial100_6k_vanilla_r2_train_layouts",
+     "off-centre grasps in the demonstrations, spatial suite, its training layouts", "Spatial", None),
+    ("spatial100_aim4_6k_vanilla", "spatial100_6k_vanilla_r2", "off-centre grasps in the demonstrations, spatial "
+     "suite, new layouts", "Spatial", None),
+    # CSD on the off-centre recording: the 66.2 % wide 64-token student against no CSD (16 tokens: two changes)
+    ("spatial100_aim4_6k_tiny64wcsd_train_layouts", "spatial100_aim4_6k_vanilla_train_layouts",
+     "CSD without LFM (64-token wide student vs none at 16 tokens), off-centre grasps, spatial suite, its training "
+     "layouts", "Spatial", ("csd_only", "vanilla")),
+    ("spatial100_aim4_6k_tiny64wcsd", "spatial100_aim4_6k_vanilla", "CSD without LFM (64-token wide student vs "
+     "none at 16 tokens), off-centre grasps, spatial suite, new layouts", "Spatial", ("csd_only", "vanilla")),
+    # the clean pair: the same 64-token wide geometry without CSD, same schedule, stopped at the same step (5,239)
+    ("spatial100_aim4_6k_tiny64wcsd_train_layouts", "spatial100_aim4_6k_tiny64wvanilla_train_layouts",
+     "CSD without LFM (same 64-token wide geometry), off-centre grasps, spatial suite, its training layouts",
+     "Spatial", ("csd_only", "vanilla")),
+    ("spatial100_aim4_6k_tiny64wcsd", "spatial100_aim4_6k_tiny64wvanilla", "CSD without LFM (same 64-token wide "
+     "geometry), off-centre grasps, spatial suite, new layouts", "Spatial", ("csd_only", "vanilla")),
+    ("spatial100_aim4_6k_tiny64wcsd_seed10", "spatial100_aim4_6k_tiny64wvanilla_seed10", "CSD without LFM (same "
+     "64-token wide geometry), off-centre grasps, spatial suite, new layouts 10-19 of each task (--seed 10)",
+     "Spatial", ("csd_only", "vanilla")),
+    ("spatial100_aim4_6k_tiny64wcsd_seed20", "spatial100_aim4_6k_tiny64wvanilla_seed20", "CSD without LFM (same "
+     "64-token wide geometry), off-centre grasps, spatial suite, new layouts 20-39 of each task (--seed 20)",
+     "Spatial", ("csd_only", "vanilla")),
+    (new_layouts("spatial100_aim4_6k_tiny64wcsd"), new_layouts("spatial100_aim4_6k_tiny64wvanilla"), "CSD without "
+     "LFM (same 64-token wide geometry), off-centre grasps, spatial suite, new layouts 0-39 of each task pooled",
+     "Spatial", ("csd_only", "vanilla")),
+    # a second training seed of the no-CSD side (lfm.py --seed 1: another random init and data order)
+    ("spatial100_aim4_6k_tiny64wvanilla_s1_train_layouts", "spatial100_aim4_6k_tiny64wvanilla_train_layouts",
+     "run to run: the same no-CSD recipe trained with --seed 1 vs seed 0, spatial suite, its training layouts",
+     "Spatial", None),
+    ("spatial100_aim4_6k_tiny64wcsd_train_layouts", "spatial100_aim4_6k_tiny64wvanilla_s1_train_layouts",
+     "CSD without LFM (same 64-token wide geometry) vs the no-CSD seed-1 run, spatial suite, its training layouts",
+     "Spatial", ("csd_only", "vanilla")),
+    (new_layouts("spatial100_aim4_6k_tiny64wcsd"), new_layouts("spatial100_aim4_6k_tiny64wvanilla_s1"), "CSD "
+     "without LFM (same 64-token wide geometry) vs the no-CSD seed-1 run, spatial suite, new layouts 0-39 pooled",
+     "Spatial", ("csd_only", "vanilla")),
+    # a second seed of the CSD side (csd.py --seed 1 student, lfm.py --seed 1), and both seeds of each side pooled
+    ("spatial100_aim4_6k_tiny64wcsd_s1_train_layouts", "spatial100_aim4_6k_tiny64wcsd_train_layouts",
+     "run to run: the CSD recipe with seed 1 in both stages vs seed 0, spatial suite, its training layouts",
+     "Spatial", None),
+    (new_layouts("spatial100_aim4_6k_tiny64wcsd_s1"), new_layouts("spatial100_aim4_6k_tiny64wcsd"), "run to run: "
+     "the CSD recipe with seed 1 in both stages vs seed 0, spatial suite, new layouts 0-39 pooled", "Spatial", None),
+    (tuple(f"spatial100_aim4_6k_tiny64wcsd{s}_train_layouts" for s in ("", "_s1")),
+     tuple(f"spatial100_aim4_6k_tiny64wvanilla{s}_train_layouts" for s in ("", "_s1")), "CSD without LFM (same "
+     "64-token wide geometry), two training seeds a side pooled, spatial suite, its training layouts", "Spatial",
+     ("csd_only", "vanilla")),
+    (sum((new_layouts(f"spatial100_aim4_6k_tiny64wcsd{s}") for s in ("", "_s1")), ()),
+     sum((new_layouts(f"spatial100_aim4_6k_tiny64wvanilla{s}") for s in ("", "_s1")), ()), "CSD without LFM (same "
+     "64-token wide geometry), two training seeds a side pooled, spatial suite, new layouts 0-39", "Spatial",
+     ("csd_only", "vanilla")),
+    # XS-VLA on the same setup: the CSD seed-0 run with the latent on (same student, recording, schedule, seed)
+    ("spatial100_aim4_6k_tiny64wxsvla_train_layouts", "spatial100_aim4_6k_tiny64wcsd_train_layouts", "LFM with CSD "
+     "(the CSD seed-0 run with the latent on), off-centre grasps, spatial suite, its training layouts", "Spatial",
+     ("xsvla", "csd_only")),
+    (new_layouts("spatial100_aim4_6k_tiny64wxsvla"), new_layouts("spatial100_aim4_6k_tiny64wcsd"), "LFM with CSD "
+     "(the CSD seed-0 run with the latent on), off-centre grasps, spatial suite, new layouts 0-39 pooled", "Spatial",
+     ("xsvla", "csd_only")),
+    (new_layouts("spatial100_aim4_6k_tiny64wxsvla"),
+     sum((new_layouts(f"spatial100_aim4_6k_tiny64wcsd{s}") for s in ("", "_s1")), ()), "LFM with CSD (one seed) vs "
+     "the two CSD seeds pooled, off-centre grasps, spatial suite, new layouts 0-39", "Spatial", ("xsvla", "csd_only")),
+    (new_layouts("spatial100_aim4_6k_tiny64wxsvla"),
+     sum((new_layouts(f"spatial100_aim4_6k_tiny64wvanilla{s}") for s in ("", "_s1")), ()), "XS-VLA (CSD + LFM, one "
+     "seed) vs the two no-CSD, no-latent seeds pooled, off-centre grasps, spatial suite, new layouts 0-39", "Spatial",
+     ("xsvla", "vanilla")),
+    # the same XS-VLA checkpoint sampled with z ~ N(0, I) per chunk instead of the paper's z = 0 (--latent prior)
+    ("spatial100_aim4_6k_tiny64wxsvla_zprior_train_layouts", "spatial100_aim4_6k_tiny64wxsvla_train_layouts",
+     "z ~ N(0, I) vs z = 0 at inference, the XS-VLA checkpoint above, spatial suite, its training layouts",
+     "Spatial", None),
+    (new_layouts("spatial100_aim4_6k_tiny64wxsvla_zprior"), new_layouts("spatial100_aim4_6k_tiny64wxsvla"),
+     "z ~ N(0, I) vs z = 0 at inference, the XS-VLA checkpoint above, spatial suite, new layouts 0-39 pooled",
+     "Spatial", None))
