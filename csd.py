@@ -71,8 +71,8 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 import augment
-import data
 import backbone
+import data
 import launch
 from model import count_params, flag_bool, use_bf16
 from teacher import LABELS, LabelStore, flip_label, label_frames, make_teacher

@@ -85,7 +85,7 @@ import expert
 import launch
 import tabletop
 from libero_env import LIBERO_STEP_LIMITS, LiberoEnv, import_libero, libero_task_names
-from sim_results import EPISODE_OPTIONAL, EPISODE_SCHEMA, GRASP_STAGES, REACHED, format_table, validate_results, wilson
+from sim_results import EPISODE_OPTIONAL, EPISODE_SCHEMA, approach_summary, format_table, validate_results, wilson
 from sim_video import EpisodeVideo, contact_sheet
 
 POLICIES = ("model", "expert", "random")
@@ -523,25 +523,6 @@ def summarize(cfg: EvalConfig, results: list[dict], config: dict, timing: dict) 
                      "tasks": tasks, "approach": approach_summary(rs)}
     average = sum(v["success"] for v in suites.values()) / len(suites)
     return {"suites": suites, "average": average, "config": config, "timing": timing}
-
-
-def approach_summary(rs: list[dict]) -> dict | None:
-    """Counts of the first object reached and the median closest approach to the target (tabletop only); for the
-    pick tasks (newer files) how far the grasp of the target got, as counts per GRASP_STAGES, and how many of the
-    episodes that ended "pinched" had let go of it ("pinched_let_go"), and the median offset from the target's center at
-    the first pinch of the episodes that let go of it and of those that did not ("median_pinch_cm": newest files)."""
-    if not rs or any(r.get("reached") is None for r in rs):
-        return None
-    cms = [r["target_cm"] for r in rs if r["target_cm"] is not None]
-    out = {k: sum(r["reached"] == k for r in rs) for k in REACHED}
-    grasp = [r["grasp"] for r in rs if r.get("grasp") is not None]
-    if grasp:
-        out["grasp"] = {k: grasp.count(k) for k in GRASP_STAGES}
-        out["pinched_let_go"] = sum(r["grasp"] == "pinched" and bool(r.get("let_go")) for r in rs)
-        med = lambda v: float(np.median(v)) if v else None
-        pinch = [(r["pinch_cm"], bool(r["let_go"])) for r in rs if r.get("pinch_cm") is not None]
-        out["median_pinch_cm"] = {"let_go": med([c for c, g in pinch if g]), "kept": med([c for c, g in pinch if not g])}
-    return {**out, "median_target_cm": float(np.median(cms)) if cms else None}
 
 
 def run_config(cfg: EvalConfig, argv: list[str]) -> dict:

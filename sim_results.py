@@ -25,6 +25,7 @@ Older files lack the optional fields (per episode reached / target_cm, then gras
 its grasp counts); they still validate, and results.py marks what they do not record.
 """
 import math
+import statistics
 
 NUM, NULLSTR = (int, float), (str, type(None))  # schema types: a number, a string or null
 
@@ -139,3 +140,22 @@ def format_table(d: dict) -> str:
                  f"wall {tm['wall_s']:.0f} s (policy {tm['policy_s']:.0f} s, simulator {tm['sim_s']:.0f} s, "
                  f"setup {tm['setup_s']:.0f} s, summed over processes; {tm['cpu_s']:.0f} CPU s)")
     return "\n".join(lines)
+
+
+def approach_summary(rs: list[dict]) -> dict | None:
+    """Counts of the first object reached and the median closest approach to the target (tabletop only); for the
+    pick tasks (newer files) how far the grasp of the target got, as counts per GRASP_STAGES, and how many of the
+    episodes that ended "pinched" had let go of it ("pinched_let_go"), and the median offset from the target's center at
+    the first pinch of the episodes that let go of it and of those that did not ("median_pinch_cm": newest files)."""
+    if not rs or any(r.get("reached") is None for r in rs):
+        return None
+    cms = [r["target_cm"] for r in rs if r["target_cm"] is not None]
+    out = {k: sum(r["reached"] == k for r in rs) for k in REACHED}
+    grasp = [r["grasp"] for r in rs if r.get("grasp") is not None]
+    if grasp:
+        out["grasp"] = {k: grasp.count(k) for k in GRASP_STAGES}
+        out["pinched_let_go"] = sum(r["grasp"] == "pinched" and bool(r.get("let_go")) for r in rs)
+        med = lambda v: float(statistics.median(v)) if v else None
+        pinch = [(r["pinch_cm"], bool(r["let_go"])) for r in rs if r.get("pinch_cm") is not None]
+        out["median_pinch_cm"] = {"let_go": med([c for c, g in pinch if g]), "kept": med([c for c, g in pinch if not g])}
+    return {**out, "median_target_cm": float(statistics.median(cms)) if cms else None}
