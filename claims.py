@@ -104,4 +104,31 @@ CLAIMS = (
      "Spatial", None),
     (new_layouts("spatial100_aim4_6k_tiny64wxsvla_zprior"), new_layouts("spatial100_aim4_6k_tiny64wxsvla"),
      "z ~ N(0, I) vs z = 0 at inference, the XS-VLA checkpoint above, spatial suite, new layouts 0-39 pooled",
-     "Spatial", None))
+     "Spatial", None),
+    # LFM without CSD: the no-CSD seed-0 run with the latent on (same geometry, recording, schedule, seed)
+    ("spatial100_aim4_6k_tiny64wlfm_train_layouts", "spatial100_aim4_6k_tiny64wvanilla_train_layouts", "LFM without "
+     "CSD (the no-CSD seed-0 run with the latent on), off-centre grasps, spatial suite, its training layouts",
+     "Spatial", ("lfm_only", "vanilla")),
+    (new_layouts("spatial100_aim4_6k_tiny64wlfm"), new_layouts("spatial100_aim4_6k_tiny64wvanilla"), "LFM without "
+     "CSD (the no-CSD seed-0 run with the latent on), off-centre grasps, spatial suite, new layouts 0-39 pooled",
+     "Spatial", ("lfm_only", "vanilla")),
+    (new_layouts("spatial100_aim4_6k_tiny64wlfm"),
+     sum((new_layouts(f"spatial100_aim4_6k_tiny64wvanilla{s}") for s in ("", "_s1")), ()), "LFM without CSD (one "
+     "seed) vs the two no-CSD, no-latent seeds pooled, off-centre grasps, spatial suite, new layouts 0-39", "Spatial",
+     ("lfm_only", "vanilla")),
+    ("spatial100_aim4_6k_tiny64wxsvla_train_layouts", "spatial100_aim4_6k_tiny64wlfm_train_layouts", "CSD with LFM "
+     "(both runs with the latent on, seed 0), off-centre grasps, spatial suite, its training layouts", "Spatial",
+     ("xsvla", "lfm_only")),
+    (new_layouts("spatial100_aim4_6k_tiny64wxsvla"), new_layouts("spatial100_aim4_6k_tiny64wlfm"), "CSD with LFM "
+     "(both runs with the latent on, seed 0), off-centre grasps, spatial suite, new layouts 0-39 pooled", "Spatial",
+     ("xsvla", "lfm_only")),
+    # the LFM-only checkpoint sampled with z ~ N(0, I) (--latent prior), and both latent runs that way
+    ("spatial100_aim4_6k_tiny64wlfm_zprior_train_layouts", "spatial100_aim4_6k_tiny64wlfm_train_layouts",
+     "z ~ N(0, I) vs z = 0 at inference, the LFM-only checkpoint above, spatial suite, its training layouts",
+     "Spatial", None),
+    (new_layouts("spatial100_aim4_6k_tiny64wlfm_zprior"), new_layouts("spatial100_aim4_6k_tiny64wlfm"),
+     "z ~ N(0, I) vs z = 0 at inference, the LFM-only checkpoint above, spatial suite, new layouts 0-39 pooled",
+     "Spatial", None),
+    (new_layouts("spatial100_aim4_6k_tiny64wxsvla_zprior"), new_layouts("spatial100_aim4_6k_tiny64wlfm_zprior"),
+     "CSD with LFM, both sampled with z ~ N(0, I), off-centre grasps, spatial suite, new layouts 0-39 pooled",
+     "Spatial", ("xsvla", "lfm_only")))
