@@ -12,6 +12,11 @@ def new_layouts(stem: str) -> tuple[str, ...]:
     return stem, f"{stem}_seed10", f"{stem}_seed20"
 
 
+def all_layouts(stem: str) -> tuple[str, ...]:
+    """One policy's files on its training layouts and on new layouts 0-39, pooled in a claim."""
+    return (f"{stem}_train_layouts",) + new_layouts(stem)
+
+
 CLAIMS = (
     ("csd_only", "vanilla", "CSD without LFM", "Avg", ("csd_only", "vanilla")),
     ("xsvla", "lfm_only", "CSD with LFM", "Avg", ("xsvla", "lfm_only")),
@@ -105,6 +110,9 @@ CLAIMS = (
     (new_layouts("spatial100_aim4_6k_tiny64wxsvla_zprior"), new_layouts("spatial100_aim4_6k_tiny64wxsvla"),
      "z ~ N(0, I) vs z = 0 at inference, the XS-VLA checkpoint above, spatial suite, new layouts 0-39 pooled",
      "Spatial", None),
+    (all_layouts("spatial100_aim4_6k_tiny64wxsvla_zprior"), all_layouts("spatial100_aim4_6k_tiny64wxsvla"),
+     "z ~ N(0, I) vs z = 0 at inference, the XS-VLA checkpoint above, spatial suite, training and new layouts pooled",
+     "Spatial", None),
     # LFM without CSD: the no-CSD seed-0 run with the latent on (same geometry, recording, schedule, seed)
     ("spatial100_aim4_6k_tiny64wlfm_train_layouts", "spatial100_aim4_6k_tiny64wvanilla_train_layouts", "LFM without "
      "CSD (the no-CSD seed-0 run with the latent on), off-centre grasps, spatial suite, its training layouts",
@@ -131,4 +139,8 @@ CLAIMS = (
      "Spatial", None),
     (new_layouts("spatial100_aim4_6k_tiny64wxsvla_zprior"), new_layouts("spatial100_aim4_6k_tiny64wlfm_zprior"),
      "CSD with LFM, both sampled with z ~ N(0, I), off-centre grasps, spatial suite, new layouts 0-39 pooled",
-     "Spatial", ("xsvla", "lfm_only")))
+     "Spatial", ("xsvla", "lfm_only")),
+    (sum((all_layouts(f"spatial100_aim4_6k_tiny64w{n}_zprior") for n in ("xsvla", "lfm")), ()),
+     sum((all_layouts(f"spatial100_aim4_6k_tiny64w{n}") for n in ("xsvla", "lfm")), ()), "z ~ N(0, I) vs z = 0 at "
+     "inference, both latent checkpoints (XS-VLA, LFM only), spatial suite, training and new layouts pooled",
+     "Spatial", None))
