@@ -30,6 +30,10 @@ Method (numbered as it runs):
          says something beyond that only where it beats this control.
        - actions_only_accuracy: the flattened normalised action chunk alone (k x 7 values): an upper reference of
          what the CVAE's input carries about the operator.
+       - untrained_encoder_accuracy: mu of the same CVAE architecture freshly initialised (torch.manual_seed(--seed))
+         on the same chunks. mu is a nonlinear function of state and chunk, and the probe standardises it, so even
+         a collapsed latent (mu variance near 0) can be linearly separable; training organised the operators only
+         as far as the trained mu beats this random function of the same input.
      Also reported: active latent dims (Var over chunks of mu_d > 0.01, Burda et al. 2016) and the mean KL to
      N(0, I), to tell a collapsed latent from an uninformative one.
   5. 2-D projection: PCA (SVD of the centred mu, raw units: the latent's own geometry) of all held-out chunks,
@@ -159,14 +163,20 @@ class StateActionChunks(data.ChunkDataset):
 
 
 @torch.no_grad()
-def encode_all(policy: model.XSVLA, chunks: StateActionChunks, batch_size: int) -> dict[str, torch.Tensor]:
-    """mu, logvar (N, Z), the inputs state (N, state_dim) and flattened actions (N, S * A), episode_pos (N,)."""
+def encode_all(policy: model.XSVLA, chunks: StateActionChunks, batch_size: int,
+               seed: int = 0) -> dict[str, torch.Tensor]:
+    """mu, logvar (N, Z), mu_untrained (N, Z: the untrained-encoder control), the inputs state (N, state_dim) and
+    flattened actions (N, S * A), episode_pos (N,)."""
     loader = torch.utils.data.DataLoader(chunks, batch_size=batch_size, shuffle=False)
-    out = {k: [] for k in ("mu", "logvar", "state", "actions", "episode_pos")}
+    with torch.random.fork_rng():  # the control's init, seeded, without touching the global generator
+        torch.manual_seed(seed)
+        untrained = model.CVAEEncoder(policy.cfg).to(next(policy.cvae.parameters()).dtype).eval()
+    out = {k: [] for k in ("mu", "logvar", "mu_untrained", "state", "actions", "episode_pos")}
     for b in tqdm(loader, desc="encode mu", unit="batch", leave=False):
         mu, logvar = policy.encode_latent(b)
-        for k, v in (("mu", mu), ("logvar", logvar), ("state", b["state"]), ("actions", b["actions"].flatten(1)),
-                     ("episode_pos", b["episode_pos"])):
+        mu0 = untrained(b["state"], b["actions"], b["action_is_pad"])[0]
+        for k, v in (("mu", mu), ("logvar", logvar), ("mu_untrained", mu0), ("state", b["state"]),
+                     ("actions", b["actions"].flatten(1)), ("episode_pos", b["episode_pos"])):
             out[k].append(v.float() if v.is_floating_point() else v)
     return {k: torch.cat(v) for k, v in out.items()}
 
@@ -243,10 +253,11 @@ def scatter_png(xy: np.ndarray, labels: np.ndarray, names: list[str], path: Path
 
 # ----------------------------------------------------------------------------- 6. run
 def run_probes(enc: dict, y: torch.Tensor, train_mask: torch.Tensor, n_classes: int, l2: float) -> dict:
-    """The probe on mu, and the state-only and actions-only controls, with the same split."""
+    """The probe on mu, and the state-only, actions-only and untrained-encoder controls, with the same split."""
     te = ~train_mask
     return {name: probe(enc[key][train_mask], y[train_mask], enc[key][te], y[te], n_classes, l2)
-            for name, key in (("mu", "mu"), ("state_only", "state"), ("actions_only", "actions"))}
+            for name, key in (("mu", "mu"), ("state_only", "state"), ("actions_only", "actions"),
+                              ("untrained_encoder", "mu_untrained"))}
 
 
 def summary(res: dict) -> str:
@@ -260,7 +271,9 @@ def summary(res: dict) -> str:
             f"majority rate of {100 * res['majority']:.1f} % (per style: {per}). The same probe reaches "
             f"{100 * res['state_only_accuracy']:.1f} % (balanced {100 * ba['state_only']:.1f} %) on the normalised "
             f"state alone (what the arm's position gives away) and {100 * res['actions_only_accuracy']:.1f} % "
-            f"(balanced {100 * ba['actions_only']:.1f} %) on the action chunk alone (what the CVAE's input carries). "
+            f"(balanced {100 * ba['actions_only']:.1f} %) on the action chunk alone (what the CVAE's input carries), "
+            f"and {100 * res['untrained_encoder_accuracy']:.1f} % (balanced {100 * ba['untrained_encoder']:.1f} %) on "
+            f"the mu of the same encoder untrained (what a random function of that input gives away). "
             f"mu has {res['active_dims']} of {res['latent_dim']} active dims (total variance "
             f"{res['mu_total_variance']:.2g}) and a mean KL of {res['kl']:.3f} nats; its first two principal "
             f"components explain {100 * sum(res['explained_variance']):.1f} % of its variance ({res['png']}).")
@@ -292,7 +305,7 @@ def main(argv: list[str] | None = None) -> dict:
     names = sorted(set(styles))  # tabletop.EXPERT_STYLES is in this (alphabetical) order
     tr_idx, te_idx = split_by_episode(styles, cfg.seed)
     chunks = StateActionChunks(ds, policy.cfg.chunk_size, state_key, action_key, episodes, policy.stats, cfg.stride)
-    enc = encode_all(policy, chunks, cfg.batch_size)  # 3.
+    enc = encode_all(policy, chunks, cfg.batch_size, cfg.seed)  # 3.
     style_of = {p: names.index(s) for p, s in zip(episodes, styles)}
     y = torch.tensor([style_of[int(p)] for p in enc["episode_pos"]])
     train_pos = {episodes[i] for i in tr_idx}
@@ -320,7 +333,8 @@ def results(probes: dict, enc: dict, y, train_mask, names: list[str], ev: list[f
     var_mu = enc["mu"].var(0) if len(y) > 1 else torch.zeros(enc["mu"].shape[1])
     per_style = {s: {"accuracy": probes["mu"]["per_class"][k], "n_test": int((y_test == k).sum()),
                      "state_only": probes["state_only"]["per_class"][k],
-                     "actions_only": probes["actions_only"]["per_class"][k]} for k, s in enumerate(names)}
+                     "actions_only": probes["actions_only"]["per_class"][k],
+                     "untrained_encoder": probes["untrained_encoder"]["per_class"][k]} for k, s in enumerate(names)}
     ckpt = {"path": str(Path(cfg.ckpt).resolve()), "steps": tc.get("steps"), "step": tc.get("step"),
             "kl_weight": tc.get("kl_weight"), "holdout_frac": float(tc.get("holdout_frac", 0.1)),
             "train_config": {k: tc.get(k) for k in ("steps", "kl_weight", "kl_warmup_steps", "init", "seed",
@@ -329,7 +343,8 @@ def results(probes: dict, enc: dict, y, train_mask, names: list[str], ev: list[f
             "majority": float(torch.bincount(y_test, minlength=len(names)).max()) / max(len(y_test), 1),
             "n_train": int(train_mask.sum()), "n_test": int((~train_mask).sum()),
             "state_only_accuracy": probes["state_only"]["accuracy"],
-            "actions_only_accuracy": probes["actions_only"]["accuracy"], "per_style": per_style,
+            "actions_only_accuracy": probes["actions_only"]["accuracy"],
+            "untrained_encoder_accuracy": probes["untrained_encoder"]["accuracy"], "per_style": per_style,
             "balanced_accuracy": {k: v["balanced_accuracy"] for k, v in probes.items()},  # mean per-style recall
             "explained_variance": ev, "checkpoint": ckpt, "seed": cfg.seed, "stride": cfg.stride, "styles": names,
             "l2": cfg.l2, "latent_dim": int(enc["mu"].shape[1]), "active_dims": int((var_mu > 0.01).sum()),
@@ -339,10 +354,10 @@ def results(probes: dict, enc: dict, y, train_mask, names: list[str], ev: list[f
 
 def write_results(res: dict, out: Path):
     """<out>/latent.json: probe_accuracy, chance, majority, n_train, n_test (chunks), n_episodes_train,
-    n_episodes_test, state_only_accuracy, actions_only_accuracy, per_style, explained_variance (2 PCs),
-    checkpoint (path, steps, step, kl_weight, holdout_frac, train_config), command, seed, stride, and the context
-    keys balanced_accuracy (mu / state_only / actions_only), split, dataset, styles, l2, episodes_train/test,
-    latent_dim, active_dims, mu_total_variance, kl, png."""
+    n_episodes_test, state_only_accuracy, actions_only_accuracy, untrained_encoder_accuracy, per_style,
+    explained_variance (2 PCs), checkpoint (path, steps, step, kl_weight, holdout_frac, train_config), command,
+    seed, stride, and the context keys balanced_accuracy (mu / state_only / actions_only / untrained_encoder),
+    split, dataset, styles, l2, episodes_train/test, latent_dim, active_dims, mu_total_variance, kl, png."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "latent.json").write_text(json.dumps(res, indent=2))
 

@@ -351,10 +351,18 @@ def latent_md(latents: list[tuple[Path, dict]], link) -> list[str]:
         rows = [[checkpoint_name(d), num(d, "kl", lambda v: f"{v:.3f}"), num(d, "active_dims", str),
                  num(d, "probe_accuracy", lambda v: pct(v, 1) + " %"),
                  num(d, "state_only_accuracy", lambda v: pct(v, 1) + " %"),
-                 num(d, "actions_only_accuracy", lambda v: pct(v, 1) + " %"), link(p)] for p, d in latents]
+                 num(d, "actions_only_accuracy", lambda v: pct(v, 1) + " %"),
+                 num(d, "untrained_encoder_accuracy", lambda v: pct(v, 1) + " %"), probed_episodes(d),
+                 num(d, "seed", str), link(p)] for p, d in latents]
         out += table(["checkpoint", "KL (nats)", "active dims", "probe on mu", "state alone", "action chunk alone",
-                      "file"], rows)
+                      "untrained encoder", "episodes probed", "probe seed", "file"], rows)
     return out
+
+
+def probed_episodes(d: dict) -> str:
+    """latent_probe.py's split: the episodes lfm.py held out, or all of them (seen in training) where none were."""
+    what = {"heldout": "held-out", "train": "training (none held out)"}.get(d.get("split"), "-")
+    return what + (f", {Path(d['dataset']).name}" if isinstance(d.get("dataset"), str) else "")
 
 
 def checkpoint_name(d: dict) -> str:

@@ -97,11 +97,28 @@ def test_chunks_match_chunkdataset_without_images(dataset, ckpt):
     assert int((~chunks[4]["action_is_pad"]).sum()) == 2 and "images" not in chunks[0]
 
 
+def test_untrained_encoder_control_is_seeded_fresh_and_leaves_the_global_generator(dataset, ckpt):
+    ds = data.LeRobotDataset(dataset)
+    policy = model.XSVLA.from_pretrained(str(ckpt)).eval()
+    chunks = lp.StateActionChunks(ds, policy.cfg.chunk_size, data.STATE_KEY, data.ACTION_KEY, [6, 7], policy.stats, 3)
+    after = []
+    for seed in (0, 1):
+        torch.manual_seed(123)
+        a = lp.encode_all(policy, chunks, batch_size=4, seed=seed)
+        after.append(torch.rand(3))
+    assert torch.equal(*after)  # the control's seed does not leak into the global generator
+    a, b, c = (lp.encode_all(policy, chunks, 4, seed=s) for s in (0, 0, 1))
+    assert a["mu_untrained"].shape == a["mu"].shape
+    assert torch.equal(a["mu_untrained"], b["mu_untrained"]) and torch.equal(a["mu"], c["mu"])  # seeded; mu fixed
+    assert not torch.allclose(a["mu_untrained"], c["mu_untrained"])  # another seed, another random encoder
+    assert not torch.allclose(a["mu_untrained"], a["mu"])  # not the trained encoder
+
+
 def test_end_to_end_writes_json_and_png(result, dataset):
     res, out = result
     saved = json.loads((out / "latent.json").read_text())
     keys = {"probe_accuracy", "chance", "majority", "n_train", "n_test", "n_episodes_train", "n_episodes_test",
-            "state_only_accuracy", "actions_only_accuracy", "per_style", "explained_variance", "checkpoint",
+            "state_only_accuracy", "actions_only_accuracy", "untrained_encoder_accuracy", "per_style", "explained_variance", "checkpoint",
             "command", "seed", "stride"}
     assert keys <= set(saved) and saved["probe_accuracy"] == res["probe_accuracy"]
     # held out by lfm.py: episodes 6..11, 2 per style -> 1 per style on each side; 5 chunks each at stride 3
@@ -110,7 +127,7 @@ def test_end_to_end_writes_json_and_png(result, dataset):
     assert saved["n_train"] == saved["n_test"] == 3 * len(range(0, T, 3))
     assert saved["chance"] == pytest.approx(1 / 3) and saved["majority"] == pytest.approx(1 / 3)
     assert set(saved["per_style"]) == set(STYLES) and all(v["n_test"] == 5 for v in saved["per_style"].values())
-    for key in ("probe_accuracy", "state_only_accuracy", "actions_only_accuracy"):
+    for key in ("probe_accuracy", "state_only_accuracy", "actions_only_accuracy", "untrained_encoder_accuracy"):
         assert 0.0 <= saved[key] <= 1.0
     per = [v["accuracy"] for v in saved["per_style"].values()]  # equal test counts: balanced = plain accuracy
     assert saved["balanced_accuracy"]["mu"] == pytest.approx(np.mean(per)) == pytest.approx(saved["probe_accuracy"])

@@ -332,8 +332,11 @@ def test_csd_and_latent_sections_beside_the_paper(tree):
     assert "**62.0 %** against chance 33.3 %" in md and "n_test 90" in md
     assert "| checkpoint | KL (nats)" not in md  # one probe: no comparison table
     write(tree / "results/latent_b/latent.json", {"probe_accuracy": 0.5, "chance": 1 / 3, "kl": 0.25,
-                                                  "active_dims": 3, "checkpoint": {"path": "/x/b.ckpt"}})
+                                                  "active_dims": 3, "checkpoint": {"path": "/x/b.ckpt"},
+                                                  "split": "train", "dataset": "demos/spatial",
+                                                  "untrained_encoder_accuracy": 0.4, "seed": 1})
     md = results.main(["--results", str(tree / "results"), "--readme", ""])
     assert "**62.0 %** against chance 33.3 %" in md  # results/latent stays the one described
-    assert row(md, "b.ckpt") == ["b.ckpt", "0.250", "3", "50.0 %", "-", "-", "latent_b/latent.json"]
+    assert row(md, "b.ckpt") == ["b.ckpt", "0.250", "3", "50.0 %", "-", "-", "40.0 %",
+                                 "training (none held out), spatial", "1", "latent_b/latent.json"]
     assert row(md, "?")[3] == "62.0 %"
