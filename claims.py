@@ -143,4 +143,14 @@ CLAIMS = (
     (sum((all_layouts(f"spatial100_aim4_6k_tiny64w{n}_zprior") for n in ("xsvla", "lfm")), ()),
      sum((all_layouts(f"spatial100_aim4_6k_tiny64w{n}") for n in ("xsvla", "lfm")), ()), "z ~ N(0, I) vs z = 0 at "
      "inference, both latent checkpoints (XS-VLA, LFM only), spatial suite, training and new layouts pooled",
-     "Spatial", None))
+     "Spatial", None),
+    # image-only pretraining + LFM: the XS-VLA recipe with the image-only student (csd.py --image_only)
+    ("spatial100_aim4_6k_tiny64wxsvla_train_layouts", "spatial100_aim4_6k_tiny64wimage_only_train_layouts",
+     "spatial labels vs image-only pretraining (both with the latent), off-centre grasps, spatial suite, its training "
+     "layouts", "Spatial", ("xsvla", "image_only")),
+    (new_layouts("spatial100_aim4_6k_tiny64wxsvla"), new_layouts("spatial100_aim4_6k_tiny64wimage_only"), "spatial "
+     "labels vs image-only pretraining (both with the latent), off-centre grasps, spatial suite, new layouts 0-39 "
+     "pooled", "Spatial", ("xsvla", "image_only")),
+    (all_layouts("spatial100_aim4_6k_tiny64wimage_only"), all_layouts("spatial100_aim4_6k_tiny64wlfm"), "image-only "
+     "pretraining vs none (both with the latent), off-centre grasps, spatial suite, training and new layouts pooled",
+     "Spatial", ("image_only", "lfm_only")))
