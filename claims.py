@@ -151,6 +151,18 @@ CLAIMS = (
     (new_layouts("spatial100_aim4_6k_tiny64wxsvla"), new_layouts("spatial100_aim4_6k_tiny64wimage_only"), "spatial "
      "labels vs image-only pretraining (both with the latent), off-centre grasps, spatial suite, new layouts 0-39 "
      "pooled", "Spatial", ("xsvla", "image_only")),
+    ("spatial100_aim4_6k_tiny64wxsvla", "spatial100_aim4_6k_tiny64wimage_only", "spatial labels vs image-only "
+     "pretraining (both with the latent), off-centre grasps, spatial suite, new layouts 0-9 (sim_eval.py's seed 0)",
+     "Spatial", ("xsvla", "image_only")),
+    ("spatial100_aim4_6k_tiny64wimage_only_train_layouts", "spatial100_aim4_6k_tiny64wlfm_train_layouts", "image-only "
+     "pretraining vs none (both with the latent), off-centre grasps, spatial suite, its training layouts", "Spatial",
+     ("image_only", "lfm_only")),
+    ("spatial100_aim4_6k_tiny64wimage_only", "spatial100_aim4_6k_tiny64wlfm", "image-only pretraining vs none (both "
+     "with the latent), off-centre grasps, spatial suite, new layouts 0-9 (sim_eval.py's seed 0)", "Spatial",
+     ("image_only", "lfm_only")),
+    (new_layouts("spatial100_aim4_6k_tiny64wimage_only"), new_layouts("spatial100_aim4_6k_tiny64wlfm"), "image-only "
+     "pretraining vs none (both with the latent), off-centre grasps, spatial suite, new layouts 0-39 pooled",
+     "Spatial", ("image_only", "lfm_only")),
     (all_layouts("spatial100_aim4_6k_tiny64wimage_only"), all_layouts("spatial100_aim4_6k_tiny64wlfm"), "image-only "
      "pretraining vs none (both with the latent), off-centre grasps, spatial suite, training and new layouts pooled",
      "Spatial", ("image_only", "lfm_only")))
