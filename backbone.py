@@ -46,6 +46,7 @@ TINY_VLM = dict(  # trains on a 2-core CPU; 16 image tokens per 128 px camera (8
 # the 1,200-episode recording (EXPERIMENTS.md, "More image tokens move CSD further"): 64 tokens beat 16 (54-57 % vs 48 %).
 WIDE_TEXT = {**TINY_VLM["text_config"], "hidden_size": 256, "intermediate_size": 768, "num_attention_heads": 8,
              "num_key_value_heads": 4}
+WIDER_TEXT = {**WIDE_TEXT, "hidden_size": 384, "intermediate_size": 1152, "num_attention_heads": 12}
 TINY_GEOMETRIES = {
     "tiny": TINY_VLM,
     "tiny64": {**TINY_VLM, "scale_factor": 1},  # 64 tokens: the same 8x8 patches, no pixel shuffle
@@ -55,6 +56,7 @@ TINY_GEOMETRIES = {
                   "text_config": WIDE_TEXT},  # tiny64p8's 8 px patches with tiny64w's wide text model
     "tiny64ww": {**TINY_VLM, "scale_factor": 1, "text_config": WIDE_TEXT,  # tiny64w with the vision tower as wide
                  "vision_config": {**TINY_VLM["vision_config"], "hidden_size": 256, "intermediate_size": 1024}},
+    "tiny64w3": {**TINY_VLM, "scale_factor": 1, "text_config": WIDER_TEXT},  # tiny64 with the text model 3x as wide
 }
 SPECIAL_TOKENS = ["<pad>", "<|im_start|>", "<end_of_utterance>", "<image>", "<fake_token_around_image>",
                   "<global-img>"]  # ids 0..5 in every tiny tokenizer; <image> = 3 = TINY_VLM image_token_id

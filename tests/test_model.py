@@ -148,7 +148,8 @@ def test_save_load_reproduces_actions_bit_for_bit(policy, tmp_path):
 def test_named_tiny_geometries_set_the_image_tokens(tmp_path):
     for name, n, width, vwidth, depth in (("tiny", 16, 128, 128, 2), ("tiny64", 64, 128, 128, 2),
                                           ("tiny64p8", 64, 128, 128, 2), ("tiny64w", 64, 256, 128, 2),
-                                          ("tiny64p8w", 64, 256, 128, 2), ("tiny64ww", 64, 256, 256, 2)):
+                                          ("tiny64p8w", 64, 256, 128, 2), ("tiny64ww", 64, 256, 256, 2),
+                                          ("tiny64w3", 64, 384, 128, 2)):
         vlm, proc = backbone.load_vlm(name)
         assert backbone.image_seq_len(vlm.config) == n == proc.image_seq_len  # tokens per 128 px camera
         assert vlm.config.text_config.hidden_size == width  # text model width
