@@ -13,7 +13,8 @@ Method (numbered as it runs):
   2. Episodes: the ones lfm.py held out for its z = 0 diagnostic, data.split_episodes(num_episodes, holdout_frac)
      as lfm.py `setup` calls it (positions in ds.episodes). The recording is repetition-major, so this tail
      covers every task, and styles rotate through it. With holdout_frac 0 the checkpoint trained on every episode;
-     the probe then runs on all of them and says so (`split: "train"`).
+     the probe then runs on all of them and says so (`split: "train"`). A --dataset that is another recording
+     than the checkpoint's (e.g. the same suite recorded with another --seed) is probed whole (`split: "other"`).
   3. Every --stride-th frame of those episodes (frames 0, stride, 2 stride, ... of each episode; stride 4 keeps
      neighbouring chunks, which overlap by 12 of 16 steps, from being near-duplicates) -> the normalised state,
      the normalised action chunk a_{t:t+k} and its pad mask exactly as data.ChunkDataset builds them, but without
@@ -107,10 +108,21 @@ def load_policy(ckpt: str) -> tuple[model.XSVLA, dict]:
 
 
 # ----------------------------------------------------------------------------- 2. episodes and styles
-def heldout_episodes(num_episodes: int, holdout_frac: float) -> tuple[list[int], str]:
-    """The positions lfm.py held out (data.split_episodes, as lfm.py setup calls it); all episodes if none were."""
+def heldout_episodes(num_episodes: int, holdout_frac: float, other_recording: bool = False) -> tuple[list[int], str]:
+    """The positions lfm.py held out (data.split_episodes, as lfm.py setup calls it); all episodes if none were,
+    or if the dataset is another recording than the checkpoint trained on (split "other": none of it was seen)."""
+    if other_recording:
+        return list(range(num_episodes)), "other"
     _, held = data.split_episodes(num_episodes, holdout_frac)
     return (held, "heldout") if held else (list(range(num_episodes)), "train")
+
+
+def is_other_recording(dataset: str, trained_on: str | None) -> bool:
+    """Whether --dataset names another recording than the checkpoint's train_config one (paths compared resolved)."""
+    if not dataset or not trained_on:
+        return False
+    same = lambda a, b: a == b or (Path(a).exists() and Path(b).exists() and Path(a).resolve() == Path(b).resolve())
+    return not same(dataset, trained_on)
 
 
 def episode_styles(ds: data.LeRobotDataset, episodes: list[int], key: str) -> list[str]:
@@ -300,7 +312,8 @@ def main(argv: list[str] | None = None) -> dict:
     policy, tc = load_policy(cfg.ckpt)  # 1.
     ds, state_key, action_key = open_data(cfg, policy, tc)
     holdout_frac = float(tc.get("holdout_frac", 0.1))
-    episodes, split = heldout_episodes(ds.num_episodes, holdout_frac)  # 2.
+    other = is_other_recording(cfg.dataset, tc.get("dataset"))
+    episodes, split = heldout_episodes(ds.num_episodes, holdout_frac, other)  # 2.
     styles = episode_styles(ds, episodes, cfg.style_key)
     names = sorted(set(styles))  # tabletop.EXPERT_STYLES is in this (alphabetical) order
     tr_idx, te_idx = split_by_episode(styles, cfg.seed)

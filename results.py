@@ -360,8 +360,10 @@ def latent_md(latents: list[tuple[Path, dict]], link) -> list[str]:
 
 
 def probed_episodes(d: dict) -> str:
-    """latent_probe.py's split: the episodes lfm.py held out, or all of them (seen in training) where none were."""
-    what = {"heldout": "held-out", "train": "training (none held out)"}.get(d.get("split"), "-")
+    """latent_probe.py's split: the episodes lfm.py held out, all of them (seen in training) where none were, or
+    all of another recording's."""
+    what = {"heldout": "held-out", "train": "training (none held out)",
+            "other": "another recording (none trained on)"}.get(d.get("split"), "-")
     return what + (f", {Path(d['dataset']).name}" if isinstance(d.get("dataset"), str) else "")
 
 

@@ -80,6 +80,16 @@ def test_heldout_episodes_are_lfms():
     assert lp.heldout_episodes(400, 0.1) == (list(range(360, 400)), "heldout")
     assert lp.heldout_episodes(12, 0.5)[0] == data.split_episodes(12, 0.5)[1]
     assert lp.heldout_episodes(5, 0.0) == (list(range(5)), "train")
+    assert lp.heldout_episodes(5, 0.0, other_recording=True) == (list(range(5)), "other")
+    assert lp.heldout_episodes(400, 0.1, other_recording=True)[0] == list(range(400))
+
+
+def test_other_recording_is_told_from_the_checkpoints_own(tmp_path):
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    a = str(tmp_path / "a")
+    assert not lp.is_other_recording("", a) and not lp.is_other_recording(a, None)  # no --dataset / not recorded
+    assert not lp.is_other_recording(a, a) and not lp.is_other_recording(str(tmp_path / "b" / ".." / "a"), a)
+    assert lp.is_other_recording(str(tmp_path / "b"), a) and lp.is_other_recording("org/hub_id", a)
 
 
 def test_chunks_match_chunkdataset_without_images(dataset, ckpt):
