@@ -165,4 +165,10 @@ CLAIMS = (
      "Spatial", ("image_only", "lfm_only")),
     (all_layouts("spatial100_aim4_6k_tiny64wimage_only"), all_layouts("spatial100_aim4_6k_tiny64wlfm"), "image-only "
      "pretraining vs none (both with the latent), off-centre grasps, spatial suite, training and new layouts pooled",
-     "Spatial", ("image_only", "lfm_only")))
+     "Spatial", ("image_only", "lfm_only")),
+    # the spatial recipe on all four suites (off-centre recording demos/tabletop_30_aim4, tiny64w student, 5,239 steps)
+    ("tabletop30_aim4_6k_tiny64wxsvla_zprior", "tabletop30_aim4_6k_tiny64wxsvla", "z ~ N(0, I) vs z = 0 at "
+     "inference, the full-suite XS-VLA checkpoint (off-centre recording, tiny64w student)", "Avg", None),
+    ("tabletop30_aim4_6k_tiny64wxsvla", "tabletop30_aim4_6k_tiny64wcsd", "LFM with CSD, the spatial recipe on all "
+     "four suites (off-centre recording, tiny64w eval-prompt-only student, 5,239 steps, seed 0)", "Avg",
+     ("xsvla", "csd_only")))
