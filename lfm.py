@@ -46,6 +46,9 @@ Choices where the paper is silent (named, with their source):
   resumed run repeats an uninterrupted one exactly on CPU (same thread count), and the order
   does not depend on the number of DataLoader workers.
 - `--batch_size` is per process; the effective batch is batch_size x world size.
+- `--z_dropout p` (not in the paper; 0 by default): in training, a fraction p of the samples gets z = 0 instead
+  of its posterior sample, as classifier-free guidance drops its condition, so the deployment z = 0 is an input
+  the decoder has seen (the z = 0 gap above) and a latent that carries information need not be all of the answer.
 - no image augmentation by default (SmolVLA's; the paper names none for stage 2). `--random_shift N`
   moves each training image by up to N px (augment.random_shift, DrQ's), a study flag.
 """

@@ -88,6 +88,8 @@ class XSVLAConfig:
     cvae_heads: int = 8               # [silent; ACT 8]
     cvae_ff: int = 1024               # [silent; ACT 3200 (paper preset); tiny 4 x d_model]
     cvae_dropout: float = 0.1         # App. A.2 names dropout; value [ACT 0.1]
+    z_dropout: float = 0.0            # [not in the paper] training only: this fraction of samples gets z = 0 instead
+                                      # of the posterior sample, so the deployment z = 0 is an input the decoder saw
     expert_width_ratio: float = 0.75  # expert width / VLM width [SmolVLA 0.75]
     self_attn_every: int = 2          # N: joint self-attention every N-th expert layer [silent; SmolVLA 2]
     num_steps: int = 10               # Euler steps at inference [silent; SmolVLA 10]
@@ -111,6 +113,7 @@ class XSVLAConfig:
                   (c.integrator in ("euler", "midpoint"), f"integrator must be euler|midpoint, got {c.integrator!r}"),
                   (c.beta_alpha > 0 and c.beta_beta > 0, "beta_alpha and beta_beta must be > 0"),
                   (0 < c.tau_max <= 1, f"tau_max must be in (0, 1], got {c.tau_max}"),
+                  (0 <= c.z_dropout <= 1, f"z_dropout must be in [0, 1], got {c.z_dropout}"),
                   (c.num_steps >= 1, f"num_steps must be >= 1, got {c.num_steps}")]
         for ok, msg in checks:
             if not ok:
@@ -411,7 +414,8 @@ class XSVLA(nn.Module):
                 z_mode: str = "posterior"):
         """-> (loss, metrics). z_mode: "posterior" (training), "zero" (z = 0, the deployment latent) or "prior"
         (z ~ N(0, I): a diagnostic -- a collapsed decoder trained on posterior samples has only ever seen z with
-        norm near sqrt(latent_dim), never near 0, so "prior" separates that typical-set effect from information)."""
+        norm near sqrt(latent_dim), never near 0, so "prior" separates that typical-set effect from information).
+        In training mode cfg.z_dropout zeroes the posterior z of that fraction of samples (the KL still covers all)."""
         actions, is_pad = batch["actions"], batch["action_is_pad"]  # (B, S, A), (B, S)
         B = actions.shape[0]
         mu = kl = None
@@ -420,6 +424,8 @@ class XSVLA(nn.Module):
             mu, logvar = self.cvae(batch["state"], actions, is_pad)
             z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)
             kl = kl_divergence(mu, logvar)
+            if self.training and self.cfg.z_dropout > 0:  # condition dropout, as classifier-free guidance trains
+                z = z.masked_fill(torch.rand(B, 1, device=z.device) < self.cfg.z_dropout, 0.0)
         elif self.cfg.use_latent and z_mode == "zero":
             z = actions.new_zeros(B, self.cfg.latent_dim)
         elif self.cfg.use_latent and z_mode == "prior":

@@ -88,6 +88,23 @@ def test_sample_actions_z_defaults_to_zero_and_is_used(policy):
         blind.sample_actions(make_batch(blind), num_steps=1, z=zeros)
 
 
+def test_z_dropout_feeds_z_zero_in_training_only():
+    torch.manual_seed(0)
+    policy = M.XSVLA(M.XSVLAConfig.preset("tiny", z_dropout=1.0, **SMALL))
+    batch, noise, tau = make_batch(policy), torch.randn(2, policy.cfg.chunk_size, policy.cfg.action_dim), torch.rand(2)
+    flow = lambda mode: policy(batch, noise=noise, tau=tau, z_mode=mode)[1]["flow_loss"]
+    policy.train()
+    dropped, zero = flow("posterior"), flow("zero")
+    assert torch.equal(dropped, zero)  # every sample's z replaced by 0
+    policy.eval()
+    assert not torch.allclose(flow("posterior"), flow("zero"))  # diagnostics keep the posterior z
+    policy.cfg.z_dropout = 0.0
+    policy.train()
+    assert not torch.allclose(flow("posterior"), zero)
+    with pytest.raises(ValueError, match="z_dropout"):
+        M.XSVLAConfig.preset("tiny", z_dropout=1.5)
+
+
 def test_cached_prefix_equals_recomputed_prefix(policy):
     batch, noise = make_batch(policy), torch.randn(2, policy.cfg.chunk_size, policy.cfg.action_dim)
     cached = policy.sample_actions(batch, noise=noise)
