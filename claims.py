@@ -171,4 +171,10 @@ CLAIMS = (
      "inference, the full-suite XS-VLA checkpoint (off-centre recording, tiny64w student)", "Avg", None),
     ("tabletop30_aim4_6k_tiny64wxsvla", "tabletop30_aim4_6k_tiny64wcsd", "LFM with CSD, the spatial recipe on all "
      "four suites (off-centre recording, tiny64w eval-prompt-only student, 5,239 steps, seed 0)", "Avg",
-     ("xsvla", "csd_only")))
+     ("xsvla", "csd_only")),
+    ("tabletop30_aim4_6k_tiny64wcsd", "tabletop30_aim4_6k_tiny64wvanilla", "CSD without LFM (same tiny64w geometry "
+     "both sides), the spatial recipe on all four suites (off-centre recording, 5,239 steps, seed 0)", "Avg",
+     ("csd_only", "vanilla")),
+    ("tabletop30_aim4_6k_tiny64wcsd_demo_layouts_5ep", "tabletop30_aim4_6k_tiny64wvanilla_demo_layouts_5ep",
+     "CSD without LFM (same tiny64w geometry both sides), the spatial recipe on all four suites, its training "
+     "layouts (5 per task)", "Avg", ("csd_only", "vanilla")))
