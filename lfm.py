@@ -49,6 +49,7 @@ Choices where the paper is silent (named, with their source):
 - `--z_dropout p` (not in the paper; 0 by default): in training, a fraction p of the samples gets z = 0 instead
   of its posterior sample, as classifier-free guidance drops its condition, so the deployment z = 0 is an input
   the decoder has seen (the z = 0 gap above) and a latent that carries information need not be all of the answer.
+  Measured (EXPERIMENTS.md): at p = 0.5 the gap closes but the latent empties (0.009 nats against 3.4 at p = 0).
 - no image augmentation by default (SmolVLA's; the paper names none for stage 2). `--random_shift N`
   moves each training image by up to N px (augment.random_shift, DrQ's), a study flag.
 """
