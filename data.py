@@ -557,10 +557,21 @@ class ChunkDataset(torch.utils.data.Dataset):
 
 
 # ----------------------------------------------------------------------------- the embedded dataset
+def recorded_layouts(info: dict) -> str | None:
+    """The tabletop layout protocol (tabletop.LAYOUTS) a dataset's meta/info.json records: its "layouts" key;
+    "random" for a tabletop recording made before the protocols had names (they all used it); None for any other
+    dataset (LIBERO's own)."""
+    return info.get("layouts", "random" if "tabletop" in info else None)
+
+
 def ensure_embedded_dataset(path: str | Path = DEFAULT_DATASET) -> Path:
     """The embedded tabletop dataset at path, recorded with the defaults (record.py) if it is missing."""
     path = Path(path)
     if (path / "meta/info.json").exists():
+        layouts = recorded_layouts(json.loads((path / "meta/info.json").read_text()))
+        if layouts != "libero":
+            raise SystemExit(f"embedded dataset {path} was recorded on layouts={layouts!r}, the defaults use 'libero': "
+                             f"delete it to re-record, or pass it with --dataset to train on it anyway")
         return path
     print(f"embedded dataset {path} is missing: recording it with the defaults (a few minutes)")
     import record  # record.py imports this module

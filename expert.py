@@ -133,11 +133,11 @@ def rollout(env, experts, seed=None, init_state=None):
     return bool(info["success"]), t + 1, env.failure_reason()
 
 
-def check_expert(suite, episodes, seed, progress=None):
+def check_expert(suite, episodes, seed, progress=None, layouts="libero"):
     """Every style and the style-averaged policy on `episodes` demo seeds of each task of `suite`."""
     by_style, averaged, steps = {s: [] for s in EXPERT_STYLES}, [], []
     for task_id in range(len(SUITES[suite])):
-        env = make_env(suite, task_id, render=False)
+        env = make_env(suite, task_id, render=False, layouts=layouts)
         for ep in range(seed, seed + episodes):
             for s, name in enumerate(EXPERT_STYLES):
                 ok, n, _ = rollout(env, [ScriptedExpert(s, seed=ep)], seed=ep)

@@ -429,7 +429,8 @@ class Trainer:
 
     def save(self):
         if self.rank == 0:
-            save_checkpoint(self.out, self.policy, self.opt, self.step, dataclasses.asdict(self.cfg) | {"world_size": self.world},
+            run = {"world_size": self.world, "data_layouts": data.recorded_layouts(self.train_ds.ds.info)}
+            save_checkpoint(self.out, self.policy, self.opt, self.step, dataclasses.asdict(self.cfg) | run,
                             self.metrics_path)
         self.last_saved = self.step
 

@@ -7,7 +7,8 @@ the action, and the simulator's annotation of the current sub-task's target (ann
 target_visible), which CSD's oracle teacher reads. Episodes are written repetition-major, so data.split_episodes'
 held-out tail covers every task. Workers are spawned processes, each with its own environments (EGL contexts do
 not survive a fork). `--styles` records a subset of the operators on the same layouts (the seeds do not depend
-on it): `--styles right_mid` is the single-operator control for the multi-operator default.
+on it): `--styles right_mid` is the single-operator control for the multi-operator default. `--layouts` picks the layout
+protocol (tabletop.py's module docstring, "Layouts"): libero, the default, or random; meta/info.json records it.
 
 `--action_noise s` records DART-style demonstrations (Laskey et al. 2017, "DART: Noise Injection for Robust
 Imitation Learning"): the simulator executes the operator's action plus temporally correlated Gaussian noise
@@ -54,9 +55,13 @@ class RecordConfig:
     styles: str = "all"  # operator styles, rotating: "all" or comma-separated names / ids of tabletop.EXPERT_STYLES
     action_noise: float = 0.0  # DART noise std (action units) on the executed motion; 0: none (module docstring)
     grasp_jitter: float = 0.0  # grasp offsets drawn from [-d, d] m along the pads' face; 0: centred (module docstring)
+    layouts: str = "libero"  # layout protocol: libero (one scene per task, perturbed) | random (anywhere on the table)
 
     def __post_init__(self):
         self.style_ids()  # fail on a bad name before anything is recorded
+        from tabletop import LAYOUTS
+        if self.layouts not in LAYOUTS:
+            raise ValueError(f"layouts must be one of {', '.join(LAYOUTS)}, got {self.layouts!r}")
         if self.episodes_per_task < 1:
             raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
         if self.image_size < 16:
@@ -106,7 +111,7 @@ class ActionNoise:
         return executed
 
 
-_ENVS: dict = {}  # per worker process: (suite, task_id, image_size) -> env
+_ENVS: dict = {}  # per worker process: (suite, task_id, image_size, layouts) -> env
 
 
 def close_envs(envs) -> None:
@@ -123,9 +128,10 @@ def _record_one(job: dict) -> dict:
     """Run one scripted demonstration; frames hold PNG bytes (encoded here, in the worker)."""
     import expert
     import tabletop
-    key = (job["suite"], job["task_id"], job["image_size"])
+    key = (job["suite"], job["task_id"], job["image_size"], job["layouts"])
     if key not in _ENVS:
-        _ENVS[key] = tabletop.make_env(job["suite"], job["task_id"], image_size=job["image_size"])
+        _ENVS[key] = tabletop.make_env(job["suite"], job["task_id"], image_size=job["image_size"],
+                                       layouts=job["layouts"])
     env = _ENVS[key]
     offset = float(np.random.default_rng([job["seed"], 2]).uniform(-1, 1)) * job["grasp_jitter"]
     operator = expert.ScriptedExpert(job["style"], seed=job["seed"], grasp_offset=offset)
@@ -166,16 +172,17 @@ def record_jobs(cfg: RecordConfig) -> list[dict]:
         for pos, (s, t) in enumerate(tasks):
             jobs.append({"suite": s, "task_id": t, "style": styles[(rep + pos) % len(styles)],
                          "seed": cfg.seed * 1_000_000 + len(jobs), "image_size": cfg.image_size,
-                         "action_noise": cfg.action_noise, "grasp_jitter": cfg.grasp_jitter})
+                         "action_noise": cfg.action_noise, "grasp_jitter": cfg.grasp_jitter, "layouts": cfg.layouts})
     return jobs
 
 
 def record(out: str = DEFAULT_DATASET, suite: str = "all", episodes_per_task: int = DEFAULT_EPISODES_PER_TASK,
            seed: int = 0, workers: int = 2, image_size: int = 128, styles: str = "all",
-           action_noise: float = 0.0, grasp_jitter: float = 0.0) -> Path:
+           action_noise: float = 0.0, grasp_jitter: float = 0.0, layouts: str = "libero") -> Path:
     """Record scripted multi-style demonstrations into a LeRobot v3.0 dataset; keep successes only."""
     import tabletop
-    cfg = RecordConfig(out, suite, episodes_per_task, seed, workers, image_size, styles, action_noise, grasp_jitter)
+    cfg = RecordConfig(out, suite, episodes_per_task, seed, workers, image_size, styles, action_noise, grasp_jitter,
+                       layouts)
     out_path = Path(cfg.out)
     if (out_path / "meta/info.json").exists():
         raise SystemExit(f"--out {out_path}: a dataset is already there (delete it or choose another folder)")
@@ -207,6 +214,7 @@ def record(out: str = DEFAULT_DATASET, suite: str = "all", episodes_per_task: in
     writer.close()
     info_path = tmp / "meta/info.json"
     info = json.loads(info_path.read_text())
+    info["layouts"] = cfg.layouts  # data.recorded_layouts reads it
     info["tabletop"] = {**dataclasses.asdict(cfg), "attempted": len(jobs), "discarded": discarded}
     info_path.write_text(json.dumps(info, indent=4))
     if out_path.exists():

@@ -85,7 +85,8 @@ import expert
 import launch
 import tabletop
 from libero_env import LIBERO_STEP_LIMITS, LiberoEnv, import_libero, libero_task_names
-from sim_results import EPISODE_OPTIONAL, EPISODE_SCHEMA, approach_summary, format_table, validate_results, wilson
+from sim_results import (EPISODE_OPTIONAL, EPISODE_SCHEMA, approach_summary, format_table, layouts_note,
+                         validate_results, wilson)
 from sim_video import EpisodeVideo, contact_sheet
 
 POLICIES = ("model", "expert", "random")
@@ -111,6 +112,7 @@ class EvalConfig:
     device: str = "auto"  # auto | cpu | cuda
     video_dir: str = ""  # one MP4 per episode and a contact sheet PNG per suite go here
     json: str = ""  # results path (default runs/sim_eval/<suite>_<policy>.json)
+    layouts: str = "libero"  # tabletop layout protocol: libero (one scene per task, perturbed) | random (LIBERO: its own)
     demo_layouts: str = ""  # LeRobot dataset folder: replay its recorded layouts per task (training-layout check)
     fault_episode: str = ""  # test hook "suite/task/episode[:nan]": make that episode's simulator fail at step 3
     quiet: bool = False  # no progress bar
@@ -127,6 +129,8 @@ class EvalConfig:
         for name in ("threads", "n_action_steps", "num_steps", "max_steps", "render_size", "settle_steps"):
             if getattr(self, name) < 0:
                 raise SystemExit(f"--{name} must be >= 0, got {getattr(self, name)}")
+        if self.layouts not in tabletop.LAYOUTS:
+            raise SystemExit(f"--layouts {self.layouts!r}: expected one of {', '.join(tabletop.LAYOUTS)}")
         if self.demo_layouts and not self.suite.startswith("tabletop"):
             raise SystemExit("--demo_layouts: recorded layouts exist for tabletop_* suites only")
         if self.latent not in ("zero", "prior"):
@@ -156,7 +160,7 @@ def episode_seed(seed: int, suite: str, task_id: int, episode: int) -> int:
 def make_env(suite: str, task_id: int, cfg: EvalConfig, render: bool):
     if suite in LIBERO_STEP_LIMITS:
         return LiberoEnv(suite, task_id, cfg.render_size or 256, cfg.settle_steps)
-    return tabletop.make_env(suite, task_id, image_size=cfg.render_size or 128, render=render)
+    return tabletop.make_env(suite, task_id, image_size=cfg.render_size or 128, render=render, layouts=cfg.layouts)
 
 
 def task_names(suite: str) -> list[str]:
@@ -286,14 +290,18 @@ class FaultyEnv:
         return out
 
 
-def demo_seeds(path: str, episodes_per_task: int) -> dict:
+def demo_seeds(path: str, episodes_per_task: int, layouts: str) -> dict:
     """{(suite, task_id): [layout seed of each of its first episodes_per_task recordings]} from a tabletop dataset."""
     try:
-        meta = data.LeRobotDataset(path).episodes
+        ds = data.LeRobotDataset(path)
     except Exception as e:
         raise SystemExit(f"--demo_layouts {path}: cannot read a LeRobot dataset there ({type(e).__name__}: {e})")
+    meta = ds.episodes
     if not meta or "seed" not in meta[0]:
         raise SystemExit(f"--demo_layouts {path}: its episodes record no 'seed' (not a tabletop recording)")
+    if data.recorded_layouts(ds.info) != layouts:
+        raise SystemExit(f"--demo_layouts {path}: recorded on layouts={data.recorded_layouts(ds.info)!r}, the run uses "
+                         f"--layouts {layouts}: pass the dataset's, so that its seeds replay its layouts")
     n_train = len(data.split_episodes(len(meta), 0.1)[0])  # lfm.py's default split
     out, late = {}, 0
     for ep in meta:  # sorted by episode_index
@@ -309,7 +317,8 @@ def demo_seeds(path: str, episodes_per_task: int) -> dict:
 
 def make_jobs(cfg: EvalConfig) -> list[dict]:
     """Every episode of the run in (suite, task, episode) order, with its init state and seed."""
-    jobs, layouts = [], demo_seeds(cfg.demo_layouts, cfg.episodes_per_task) if cfg.demo_layouts else None
+    jobs, layouts = [], demo_seeds(cfg.demo_layouts, cfg.episodes_per_task, cfg.layouts) if cfg.demo_layouts \
+        else None
     for s in expand_suites(cfg.suite):
         n_tasks = len(task_names(s))
         ids = [int(t) for t in cfg.tasks.split(",") if t.strip().isdigit()] if cfg.tasks else list(range(n_tasks))
@@ -522,7 +531,13 @@ def summarize(cfg: EvalConfig, results: list[dict], config: dict, timing: dict) 
                      "failures": dict(sorted(Counter(r["reason"] for r in rs if not r["success"]).items())),
                      "tasks": tasks, "approach": approach_summary(rs)}
     average = sum(v["success"] for v in suites.values()) / len(suites)
-    return {"suites": suites, "average": average, "config": config, "timing": timing}
+    tabletop_run = all(s in tabletop.SUITES for s in suites)
+    train = ((config.get("checkpoint") or {}).get("train_config") or {}).get("data_layouts")
+    out = {"layouts": cfg.layouts if tabletop_run else "libero", "train_layouts": train, "suites": suites,
+           "average": average, "config": config, "timing": timing}
+    if layouts_note(out):
+        out["layouts_note"] = layouts_note(out)
+    return out
 
 
 def run_config(cfg: EvalConfig, argv: list[str]) -> dict:

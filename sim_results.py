@@ -3,7 +3,9 @@ schema, the checks run before a file is written and again when it is read, the W
 sim_eval.py prints.
 
 The format (`sim_eval.py --json`; RESULTS_SCHEMA, checked by validate_results):
-    {"suites": {suite: {"success": float, "ci95": [lo, hi], "steps_per_episode": float, "episodes": int,
+    {"layouts": "libero" | "random",         # the layout protocol (tabletop.LAYOUTS; LIBERO suites: "libero")
+     "train_layouts": str | null,            # the checkpoint's demonstrations' protocol (null: not recorded)
+     "suites": {suite: {"success": float, "ci95": [lo, hi], "steps_per_episode": float, "episodes": int,
                         "failures": {reason: int},
                         "tasks": [{"task_id": int, "instruction": str, "success": float,
                                    "steps_per_episode": float, "episodes": int,
@@ -52,7 +54,7 @@ TASK_SCHEMA = {"task_id": int, "instruction": str, "success": NUM, "steps_per_ep
                "results": [EPISODE_SCHEMA]}
 SUITE_SCHEMA = {"success": NUM, "ci95": [NUM], "steps_per_episode": NUM, "episodes": int, "failures": {str: int},
                 "tasks": [TASK_SCHEMA]}  # optional "approach": null | {...} (newer files)
-RESULTS_SCHEMA = {"suites": {str: SUITE_SCHEMA}, "average": NUM, "timing": dict,
+RESULTS_SCHEMA = {"layouts": str, "suites": {str: SUITE_SCHEMA}, "average": NUM, "timing": dict,
                   "config": {"command": str, "eval": dict, "world_size": int, "versions": dict,
                              "checkpoint": (dict, type(None))}}
 
@@ -108,8 +110,16 @@ def validate_results(d: dict) -> None:
         raise ValueError("results.average: not the mean of the suites' success rates")
 
 
+def layouts_note(d: dict) -> str | None:
+    """A line when the checkpoint's demonstrations and the evaluation used different layout protocols."""
+    train = d.get("train_layouts")
+    if train is None or train == d["layouts"]:
+        return None
+    return f"note: the policy was trained on layouts={train} demonstrations and is evaluated on layouts={d['layouts']}"
+
+
 def format_table(d: dict) -> str:
-    lines = []
+    lines = [f"layouts: {d['layouts']}"] + [n for n in [layouts_note(d)] if n]
     for name, s in d["suites"].items():
         lo, hi = s["ci95"]
         lines.append(f"\n{name}: success {s['success']:.3f}  95% CI [{lo:.3f}, {hi:.3f}]  "

@@ -23,8 +23,16 @@ Choices (the paper is silent):
   "lift" = held 8 cm up. Long tasks advance `subtask` when the current predicate holds; success needs all at once.
 - target_center = projection of the current sub-task's object center; target_visible = inside the image and the
   camera ray to that center hits the object first (the gripper can occlude it).
+- Layouts, two protocols (make_env(..., layouts=)): "libero", the default, is LIBERO's: each task has one nominal
+  scene (tabletop_tasks.SCENES; LIBERO's BDDL files fix each task's scene and draw its init states inside regions
+  2-5 cm a side), and each episode moves every object uniformly inside +-2.5 cm of its place (cubes also turn by
+  up to +-15 degrees) and every receptacle inside +-1 cm, redrawn until the task's rule holds (libero_layout).
+  "random" draws every Spatial, Object and Long layout anywhere on the table (Goal: its one layout, jittered
+  1.5 cm): a stress test of position generalisation, in the spirit of LIBERO-PRO and LIBERO-Plus; it reproduces
+  the layouts of the suite's first version seed for seed.
 - Evaluation init states: NUM_INIT_STATES per task from rng stream (suite, task, 0, i); demonstration layouts from
-  stream (suite, task, 1, seed): separate streams, so a demo never replays an evaluation state.
+  stream (suite, task, 1, seed): separate streams, so a demo never replays an evaluation state (on either
+  protocol; on "libero" both are draws inside the same boxes).
 - Expert (expert.py): ACT-style waypoint tables (scripted_policy.py), purely time-indexed. Three operator styles
   differ in approach side (left / right / top), approach height, speed (2x range) and gripper dwell. They are
   genuinely multimodal in time: the per-step mean of the three styles' actions is at the mean of three different
@@ -32,7 +40,7 @@ Choices (the paper is silent):
 
 Run:
     python tabletop.py --list
-    python tabletop.py --expert --suite all --episodes 5 --seed 0
+    python tabletop.py --expert --suite all --episodes 5 --seed 0 [--layouts random]
     python tabletop.py --bench
 """
 import argparse
@@ -77,6 +85,8 @@ STEP_LIMITS = {"tabletop_spatial": 250, "tabletop_object": 250, "tabletop_goal":
 # reached over, the basket walls cannot.
 MIN_DIST = {("obj", "obj"): 0.16, ("obj", "plate"): 0.16, ("basket", "obj"): 0.2, ("basket", "plate"): 0.22}
 EXTENT = {"obj": HALF, "plate": PLATE_R, "basket": BASKET_IN + BASKET_WALL}
+LAYOUTS = ("libero", "random")  # the protocols: one nominal scene per task, perturbed (default) | anywhere on the table
+PERTURB = {"obj": 0.025, "receptacle": 0.01, "yaw": np.deg2rad(15)}  # libero: half-widths of the init boxes (m, rad)
 
 
 def _far_enough(pos, kind, items):
@@ -102,8 +112,9 @@ def _relation_holds(pos, land, other, rel):
     return 0.25 < t < 0.75 and np.linalg.norm(d - t * seg) < 0.05
 
 
-def sample_layout(task, rng):
-    """Returns {name: (x, y)} for objects and receptacles; raises after too many rejections."""
+def random_layout(task, rng):
+    """layouts="random": {name: (x, y)} drawn anywhere on the table under the task's rule (Goal: its one layout,
+    jittered 1.5 cm); raises after too many rejections."""
     if task.layout[0] == "goal":  # one layout, per-state jitter of 1.5 cm (LIBERO-goal: same scene, new goal)
         return {k: np.array(v) + rng.uniform(-0.015, 0.015, 2) for k, v in GOAL_LAYOUT.items()}
     for _ in range(2000):
@@ -145,6 +156,47 @@ def sample_layout(task, rng):
         if len(out) == len(task.objects) + len(task.receptacles):
             return out
     raise RuntimeError(f"could not sample a layout for task {task.name}")
+
+
+def scene_ok(task, pos):
+    """Whether {name: (x, y)} keeps the task's rule: every pair at least MIN_DIST apart, everything on the table, and
+    for Spatial the named relation held by the target (the first object) and by neither identical distractor."""
+    items = [(np.asarray(pos[n]), "obj") for n, _, _ in task.objects] + [(np.asarray(pos[r]), r)
+                                                                        for r in task.receptacles]
+    for i, (p, k) in enumerate(items):
+        if not _far_enough(p, k, items[i + 1:]) or not _in_ws(p, 0.0 if k == "obj" else EXTENT[k] - 0.04):
+            return False
+    if task.layout[0] == "relation":
+        _, land, rel = task.layout
+        other = pos["basket" if land == "plate" else "plate"]
+        holds = [_relation_holds(np.asarray(pos[n]), np.asarray(pos[land]), np.asarray(other), rel)
+                 for n, _, _ in task.objects]
+        return holds[0] and not any(holds[1:])
+    return True
+
+
+def libero_layout(task, rng):
+    """layouts="libero": the task's nominal scene (tabletop_tasks.SCENES) with every object moved uniformly inside a
+    box of +-PERTURB["obj"] around its nominal position and every receptacle inside +-PERTURB["receptacle"]
+    (LIBERO's BDDL init regions, 2-5 cm a side); draws that break scene_ok are redrawn, so the box is sampled
+    uniformly where the task's rule holds. Returns ({name: (x, y)}, {object name: yaw}); cubes turn by up to
+    +-PERTURB["yaw"] (cylinders are symmetric)."""
+    for _ in range(1000):
+        pos = {n: np.array(xy) + rng.uniform(-1, 1, 2) * PERTURB["receptacle" if n in task.receptacles else "obj"]
+               for n, xy in task.scene.items()}
+        if scene_ok(task, pos):
+            yaw = {n: rng.uniform(-1, 1) * PERTURB["yaw"] if shape == "cube" else 0.0 for n, shape, _ in task.objects}
+            return pos, yaw
+    raise RuntimeError(f"could not perturb the scene of task {task.name}: its nominal scene has no margin")
+
+
+def sample_layout(task, rng, layouts="libero"):
+    """({name: (x, y)}, {object name: yaw}) of one episode under the protocol `layouts` (LAYOUTS)."""
+    if layouts == "libero":
+        return libero_layout(task, rng)
+    if layouts == "random":
+        return random_layout(task, rng), {n: 0.0 for n, _, _ in task.objects}
+    raise ValueError(f"layouts must be one of {LAYOUTS}, got {layouts!r}")
 
 
 # ----------------------------------------------------------------------------- scene
@@ -228,8 +280,11 @@ class TabletopEnv(gymnasium.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
-    def __init__(self, task, image_size=128, render=True):
+    def __init__(self, task, image_size=128, render=True, layouts="libero"):
+        if layouts not in LAYOUTS:
+            raise ValueError(f"layouts must be one of {LAYOUTS}, got {layouts!r}")
         self.task, self.suite, self.task_id = task, task.suite, SUITES[task.suite].index(task)
+        self.layouts = layouts
         self.instruction, self.max_episode_steps = task.instruction, STEP_LIMITS[task.suite]
         self.image_size, self.render_images = image_size, render
         self.model = mujoco.MjModel.from_xml_string(build_mjcf(task, image_size))
@@ -261,13 +316,14 @@ class TabletopEnv(gymnasium.Env):
             rng = _episode_rng(self.task, 0, i)
         else:
             rng = _episode_rng(self.task, 1, 0 if seed is None else seed)
-        layout = sample_layout(self.task, rng)
+        layout, yaw = sample_layout(self.task, rng, self.layouts)
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         for r in self.task.receptacles:
             m.body_pos[self.body[r]] = [*layout[r], 0.0]
         for n in self.names:
-            d.qpos[self.qadr[n]:self.qadr[n] + 7] = [*layout[n], HALF, 1, 0, 0, 0]
+            c, s = np.cos(yaw[n] / 2), np.sin(yaw[n] / 2)  # a turn about z as a unit quaternion (w, x, y, z)
+            d.qpos[self.qadr[n]:self.qadr[n] + 7] = [*layout[n], HALF, c, 0, 0, s]
         d.qpos[:4] = [*HOME, 0.0]
         d.qpos[4:6] = FINGER_OPEN
         d.ctrl[:] = [*HOME, 0.0, FINGER_OPEN, FINGER_OPEN]
@@ -474,14 +530,15 @@ class TabletopEnv(gymnasium.Env):
         return "other"
 
 
-def make_env(suite, task_id, image_size=128, render=True):
+def make_env(suite, task_id, image_size=128, render=True, layouts="libero"):
+    """One task's environment; layouts picks the protocol (LAYOUTS; the module docstring, "Layouts")."""
     if suite not in SUITES:
         raise ValueError(f"unknown suite {suite!r}; expected one of {list(SUITES)}")
     if not 0 <= task_id < len(SUITES[suite]):
         raise ValueError(f"task_id must be in [0, {len(SUITES[suite])}) for {suite}, got {task_id}")
     if image_size < 16:
         raise ValueError(f"image_size must be >= 16, got {image_size}")
-    return TabletopEnv(SUITES[suite][task_id], image_size=image_size, render=render)
+    return TabletopEnv(SUITES[suite][task_id], image_size=image_size, render=render, layouts=layouts)
 
 
 # ----------------------------------------------------------------------------- bench, CLI
@@ -514,8 +571,11 @@ class CLIConfig:
     episodes: int = 2  # episodes per task and style for --expert
     seed: int = 0  # first demonstration seed for --expert
     image_size: int = 128  # camera resolution for --bench
+    layouts: str = "libero"  # the layout protocol for --expert: libero (one scene per task, perturbed) | random
 
     def __post_init__(self):
+        if self.layouts not in LAYOUTS:
+            raise SystemExit(f"--layouts must be one of {', '.join(LAYOUTS)}, got {self.layouts!r}")
         if self.suite != "all" and self.suite not in SUITES:
             raise SystemExit(f"--suite must be 'all' or one of {list(SUITES)}, got {self.suite!r}")
         if self.episodes < 1:
@@ -547,8 +607,8 @@ def main(argv=None):
 
         from expert import check_expert
         with tqdm(total=sum(len(SUITES[s]) for s in suites) * cfg.episodes, desc="expert") as bar:
-            result = {s: check_expert(s, cfg.episodes, cfg.seed, bar) for s in suites}
-        print(json.dumps(result))
+            result = {s: check_expert(s, cfg.episodes, cfg.seed, bar, layouts=cfg.layouts) for s in suites}
+        print(json.dumps({"layouts": cfg.layouts, **result}))
     if not (cfg.list or cfg.bench or cfg.expert):
         raise SystemExit("nothing to do: pass --list, --expert or --bench")
 

@@ -17,7 +17,7 @@ def test_record_reads_back_frame_exact(tmp_path):
     ds = data.LeRobotDataset(out, required_features=[*data.LIBERO_IMAGE_KEYS, data.STATE_KEY, data.ACTION_KEY,
                                                      data.TARGET_CENTER_KEY, data.TARGET_VISIBLE_KEY])
     info = json.loads((out / "meta/info.json").read_text())
-    assert ds.num_episodes >= 1 and info["tabletop"]["attempted"] == 10
+    assert ds.num_episodes >= 1 and info["tabletop"]["attempted"] == 10 and info["layouts"] == "libero"
     assert ds.num_episodes + info["tabletop"]["discarded"] == 10
     seeds = [e["seed"] for e in ds.episodes]
     assert len(set(seeds)) == len(seeds) and all(e["operator_style"] == tabletop.EXPERT_STYLES[e["operator_id"]]
@@ -50,6 +50,15 @@ def test_record_refuses_an_existing_dataset_and_an_unknown_suite(tmp_path):
     with pytest.raises(SystemExit, match="episodes_per_task must be >= 1"):
         record.main(["--episodes_per_task", "0", "--out", str(tmp_path / "other")])
     assert data.ensure_embedded_dataset(out) == out  # present: not re-recorded
+    with pytest.raises(SystemExit, match="layouts must be one of libero, random, got 'fixed'"):
+        record.main(["--layouts", "fixed", "--out", str(tmp_path / "other")])
+    info_path = out / "meta/info.json"  # a recording from before the protocols had names: the random one
+    info = json.loads(info_path.read_text())
+    del info["layouts"]
+    info_path.write_text(json.dumps(info))
+    assert data.recorded_layouts(info) == "random" and data.recorded_layouts({"features": {}}) is None
+    with pytest.raises(SystemExit, match="recorded on layouts='random'"):
+        data.ensure_embedded_dataset(out)  # the defaults never train on the other protocol silently
 
 
 def test_styles_choose_the_operators_on_the_same_layouts():
@@ -105,7 +114,7 @@ def test_grasp_jitter_moves_the_recorded_pinch_off_centre():
     cfg = record.RecordConfig(suite="tabletop_spatial", episodes_per_task=1, image_size=16, grasp_jitter=0.03)
     job = record.record_jobs(cfg)[0]
     r = record._record_one(job)
-    env = record._ENVS[(job["suite"], job["task_id"], 16)]
+    env = record._ENVS[(job["suite"], job["task_id"], 16, "libero")]
     assert r["success"] and 0.005 < abs(r["grasp_offset"]) <= 0.03
     assert abs(env.pinch_xy - abs(r["grasp_offset"])) < 0.01  # the pinch lands where the operator aimed (m)
     assert record._record_one(job)["grasp_offset"] == r["grasp_offset"]  # drawn per episode, from its seed

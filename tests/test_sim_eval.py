@@ -2,6 +2,7 @@
 import copy
 import importlib.util
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -55,6 +56,7 @@ def test_expert_scores_high_and_results_validate(tmp_path):
                                                                           "dropped", "other", "timeout")
         assert ep["success"] == (ep["reason"] == "none")
     assert out["config"]["eval"]["policy"] == "expert" and out["config"]["checkpoint"] is None
+    assert out["layouts"] == "libero" and out["train_layouts"] is None and "layouts_note" not in out
     assert out["timing"]["steps"] == sum(ep["steps"] for ep in episodes(out)) and out["timing"]["sim_s"] > 0
     sim_results.validate_results(out)
     for path, value in ((("suites", "tabletop_goal", "ci95"), [0.0, 0.5]),  # no longer brackets the success
@@ -92,6 +94,24 @@ def test_demo_layouts_replay_the_recorded_layouts(tmp_path):
             "--demo_layouts", str(ds))
     with pytest.raises(SystemExit, match="cannot read"):
         run(tmp_path, "--policy", "expert", "--suite", "tabletop_goal", "--demo_layouts", str(tmp_path / "none"))
+
+
+def test_a_protocol_mismatch_is_said(tmp_path, tiny_ckpt, capsys):
+    """A checkpoint trained on one layout protocol and evaluated on the other: the table and the JSON say so."""
+    ckpt = tmp_path / "random_trained.ckpt"
+    shutil.copytree(tiny_ckpt, ckpt)
+    raw = json.loads((ckpt / "config.json").read_text())
+    raw["train_config"]["data_layouts"] = "random"
+    (ckpt / "config.json").write_text(json.dumps(raw))
+    flags = ["--ckpt", str(ckpt), "--suite", "tabletop_goal", "--tasks", "0", "--episodes_per_task", "1",
+             "--max_steps", "3"]
+    out = run(tmp_path, *flags)
+    assert out["layouts"] == "libero" and out["train_layouts"] == "random"
+    assert "trained on layouts=random" in out["layouts_note"] and out["layouts_note"] in capsys.readouterr().out
+    out = run(tmp_path, *flags, "--layouts", "random")
+    assert out["layouts"] == "random" and "layouts_note" not in out
+    with pytest.raises(SystemExit, match="--layouts 'fixed': expected one of libero, random"):
+        sim_eval.main(["--layouts", "fixed"])
 
 
 def test_random_policy_scores_near_zero(tmp_path):

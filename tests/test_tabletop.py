@@ -53,8 +53,9 @@ def test_renders_nonblank_and_reproducible(suite):
     env_b.close()
 
 
-def test_demo_seeds_disjoint_from_eval_states():
-    env = T.make_env("tabletop_object", 0, render=False)
+@pytest.mark.parametrize("layouts", T.LAYOUTS)
+def test_demo_seeds_disjoint_from_eval_states(layouts):
+    env = T.make_env("tabletop_object", 0, render=False, layouts=layouts)
     evals = []
     for i in range(T.NUM_INIT_STATES):
         env.reset(options={"init_state": i})
@@ -71,10 +72,76 @@ def test_demo_seeds_disjoint_from_eval_states():
         env.step(np.zeros(6))
 
 
+def _kind(task, name):
+    return "receptacle" if name in task.receptacles else "obj"
+
+
+def test_nominal_scenes_keep_their_rules():
+    """Every task's nominal scene names exactly its objects and receptacles and keeps the task's rule (for Spatial:
+    the relation picks exactly the target among three identical cubes); Goal shares one scene, every other suite
+    has a scene per task (so the instruction still has to be read)."""
+    for suite, tasks in T.SUITES.items():
+        for t in tasks:
+            names = {n for n, _, _ in t.objects} | set(t.receptacles)
+            assert set(t.scene) == names, t.name
+            assert T.scene_ok(t, {n: np.array(xy) for n, xy in t.scene.items()}), t.name
+        scenes = {tuple(sorted(t.scene.items())) for t in tasks}
+        assert len(scenes) == (1 if suite == "tabletop_goal" else 10), suite
+    t = T.SUITES["tabletop_spatial"][0]  # the cube left of the plate: moving a distractor there breaks the rule
+    moved = {**{n: np.array(xy) for n, xy in t.scene.items()}, "cube_b": np.array(t.scene["cube_a"]) + [0, 0.01]}
+    assert not T.scene_ok(t, moved)
+
+
+def test_libero_perturbations_stay_in_their_boxes_and_keep_the_rule():
+    for tasks in T.SUITES.values():
+        for t in tasks:
+            for stream, seed in [(0, i) for i in range(0, 50, 7)] + [(1, s) for s in range(0, 700, 100)]:
+                pos, yaw = T.sample_layout(t, T._episode_rng(t, stream, seed))
+                assert T.scene_ok(t, pos), (t.name, stream, seed)
+                for n, xy in t.scene.items():
+                    assert np.abs(pos[n] - xy).max() <= T.PERTURB[_kind(t, n)] + 1e-12, (t.name, n)
+                assert all(abs(yaw[n]) <= T.PERTURB["yaw"] + 1e-12 and (shape == "cube" or yaw[n] == 0)
+                           for n, shape, _ in t.objects)
+    env = T.make_env("tabletop_object", 3, render=False)  # the env places them so, cubes turned about z
+    env.reset(options={"init_state": 5})
+    pos, yaw = T.sample_layout(env.task, T._episode_rng(env.task, 0, 5))
+    for n, shape, _ in env.task.objects:
+        np.testing.assert_allclose(env.data.xpos[env.body[n]][:2], pos[n], atol=2e-3)
+        w, z = env.data.xquat[env.body[n]][[0, 3]]
+        assert abs(2 * np.arctan2(z, w) - yaw[n]) < 0.02
+    assert len({round(v, 6) for v in yaw.values()}) > 1
+
+
+# x, y of the first two objects, recorded on the suite's first version (before the protocols had names)
+RANDOM_LAYOUTS = [("tabletop_spatial", 3, {"options": {"init_state": 7}}, [0.080951, 0.041544, -0.190497, 0.180553]),
+                  ("tabletop_object", 0, {"seed": 5}, [0.173332, -0.173932, -0.154271, -0.139221]),
+                  ("tabletop_long", 9, {"options": {"init_state": 49}}, [0.144205, -0.209764, 0.22697, -0.04735]),
+                  ("tabletop_goal", 2, {"seed": 11}, [-0.163656, -0.107842, 0.003221, -0.073807])]
+
+
+@pytest.mark.parametrize("suite, task_id, reset, xy", RANDOM_LAYOUTS)
+def test_random_layouts_are_the_earlier_ones(suite, task_id, reset, xy):
+    env = T.make_env(suite, task_id, render=False, layouts="random")
+    env.reset(**reset)
+    q = env.data.qpos
+    np.testing.assert_allclose([q[6], q[7], q[13], q[14]], xy, atol=2e-6)
+    np.testing.assert_allclose(q[9:13], [1, 0, 0, 0], atol=1e-5)  # unturned
+
+
+def test_bad_layouts_is_one_clear_error():
+    with pytest.raises(ValueError, match="layouts must be one of \\('libero', 'random'\\), got 'fixed'"):
+        T.make_env("tabletop_goal", 0, render=False, layouts="fixed")
+    with pytest.raises(ValueError, match="layouts must be one of"):
+        T.sample_layout(T.SUITES["tabletop_goal"][0], np.random.default_rng(0), "fixed")
+    with pytest.raises(SystemExit, match="--layouts must be one of libero, random"):
+        T.main(["--expert", "--layouts", "fixed"])
+
+
+@pytest.mark.parametrize("layouts", T.LAYOUTS)
 @pytest.mark.parametrize("suite", list(T.SUITES))
-def test_expert_succeeds_do_nothing_fails(suite):
+def test_expert_succeeds_do_nothing_fails(suite, layouts):
     for task_id, style in ((1, 0), (6, 2)):
-        env = T.make_env(suite, task_id, render=False)
+        env = T.make_env(suite, task_id, render=False, layouts=layouts)
         ok, steps, reason = E.rollout(env, [E.ScriptedExpert(style, seed=5)], init_state=4)
         assert ok and reason == "none" and steps < env.max_episode_steps, (suite, task_id, style, reason)
     env.reset(options={"init_state": 4})
@@ -156,12 +223,13 @@ def test_grasp_stage_says_how_far_the_grasp_got(change, stage):
     assert (pinch is None) == (change in ("never_close", "stay_high", "on_top")) and (pinch is None or pinch < 1.0)
 
 
-def test_averaged_styles_fail():
+@pytest.mark.parametrize("layouts", T.LAYOUTS)
+def test_averaged_styles_fail(layouts):
     """Multimodality: the per-step mean of the three styles' actions loses >= 30 points against every style."""
     per_style, averaged = np.zeros(3), []
     cases = [("tabletop_object", 0), ("tabletop_goal", 2), ("tabletop_spatial", 5)]
     for suite, task_id in cases:
-        env = T.make_env(suite, task_id, render=False)
+        env = T.make_env(suite, task_id, render=False, layouts=layouts)
         for seed in (0, 1):
             for s in range(3):
                 per_style[s] += E.rollout(env, [E.ScriptedExpert(s, seed=seed)], seed=seed)[0]
