@@ -25,6 +25,7 @@ Default 0: centred, the recording behind the README's default figures.
 
     python record.py --suite all --episodes_per_task 10 --out demos/tabletop --workers 2
     python record.py --suite tabletop_spatial --episodes_per_task 10 --styles right_mid --out demos/spatial100_1op
+    python record.py --suite tabletop_goal --tasks 0 --episodes_per_task 20 --out demos/goal0
     python record.py --suite tabletop_spatial --episodes_per_task 10 --grasp_jitter 0.04 --out demos/spatial100_aim4
 """
 from __future__ import annotations
@@ -48,6 +49,7 @@ from data import (ACTION_KEY, DEFAULT_DATASET, DEFAULT_EPISODES_PER_TASK, FPS, L
 class RecordConfig:
     out: str = DEFAULT_DATASET  # output dataset folder (must not exist)
     suite: str = "all"  # a tabletop suite name or "all"
+    tasks: str = ""  # comma-separated task ids to record (default: every task of the suite(s))
     episodes_per_task: int = DEFAULT_EPISODES_PER_TASK  # demonstrations attempted per task
     seed: int = 0  # base demonstration seed (tabletop keeps these layouts off the 50 eval init states)
     workers: int = 2  # worker processes, each with its own environments (0: in this process)
@@ -166,7 +168,12 @@ def record_jobs(cfg: RecordConfig) -> list[dict]:
     bad = [s for s in suites if s not in tabletop.SUITES]
     if bad:
         raise SystemExit(f"--suite {bad[0]}: unknown (expected 'all' or one of {', '.join(tabletop.SUITES)})")
-    tasks = [(s, t) for s in suites for t in range(len(tabletop.SUITES[s]))]
+    ids = [t.strip() for t in cfg.tasks.split(",")] if cfg.tasks else None
+    n = min(len(tabletop.SUITES[s]) for s in suites)
+    if ids is not None and not all(t.isdigit() and int(t) < n for t in ids):
+        raise SystemExit(f"--tasks {cfg.tasks}: task ids must be in [0, {n})")
+    chosen = None if ids is None else {int(t) for t in ids}
+    tasks = [(s, t) for s in suites for t in range(len(tabletop.SUITES[s])) if chosen is None or t in chosen]
     styles, jobs = cfg.style_ids(), []
     for rep in range(cfg.episodes_per_task):
         for pos, (s, t) in enumerate(tasks):
@@ -176,13 +183,13 @@ def record_jobs(cfg: RecordConfig) -> list[dict]:
     return jobs
 
 
-def record(out: str = DEFAULT_DATASET, suite: str = "all", episodes_per_task: int = DEFAULT_EPISODES_PER_TASK,
-           seed: int = 0, workers: int = 2, image_size: int = 128, styles: str = "all",
+def record(out: str = DEFAULT_DATASET, suite: str = "all", tasks: str = "",
+           episodes_per_task: int = DEFAULT_EPISODES_PER_TASK, seed: int = 0, workers: int = 2, image_size: int = 128, styles: str = "all",
            action_noise: float = 0.0, grasp_jitter: float = 0.0, layouts: str = "libero") -> Path:
     """Record scripted multi-style demonstrations into a LeRobot v3.0 dataset; keep successes only."""
     import tabletop
-    cfg = RecordConfig(out, suite, episodes_per_task, seed, workers, image_size, styles, action_noise, grasp_jitter,
-                       layouts)
+    cfg = RecordConfig(out, suite, tasks, episodes_per_task, seed, workers, image_size, styles, action_noise,
+                       grasp_jitter, layouts)
     out_path = Path(cfg.out)
     if (out_path / "meta/info.json").exists():
         raise SystemExit(f"--out {out_path}: a dataset is already there (delete it or choose another folder)")

@@ -67,6 +67,10 @@ def test_styles_choose_the_operators_on_the_same_layouts():
     two = record.record_jobs(record.RecordConfig(suite="tabletop_spatial", episodes_per_task=3, styles="2,0"))
     assert [j["seed"] for j in every] == [j["seed"] for j in one] == [j["seed"] for j in two]  # same layouts
     assert {j["style"] for j in one} == {1} and [j["style"] for j in two[:3]] == [2, 0, 2]
+    some = record.record_jobs(record.RecordConfig(suite="tabletop_goal", tasks="0,7", episodes_per_task=3))
+    assert [(j["task_id"]) for j in some] == [0, 7] * 3
+    with pytest.raises(SystemExit, match="--tasks 0,10: task ids must be in"):
+        record.record_jobs(record.RecordConfig(suite="tabletop_goal", tasks="0,10"))
     assert [j["style"] for j in every[:4]] == [0, 1, 2, 0]  # the default rotation, unchanged
     with pytest.raises(SystemExit, match="--styles 'slow': 'slow' is not a style id"):
         record.main(["--styles", "slow", "--out", "unused"])
