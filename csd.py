@@ -70,12 +70,12 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-import augment
-import backbone
+from xsvla import augment
+from xsvla import backbone
 import data
-import launch
+from xsvla import runtime
 from model import count_params, flag_bool, use_bf16
-from teacher import LABELS, LabelStore, flip_label, label_frames, make_teacher
+from xsvla.teacher import LABELS, LabelStore, flip_label, label_frames, make_teacher
 
 TRAIN_PROMPT = ("Identify the physical object that the instruction asks the robot to manipulate. "
                 "Return exactly one coarse position label from the predefined 3x3 spatial vocabulary.")
@@ -477,7 +477,7 @@ def curve_frames(cfg: CSDConfig, ds, items, held) -> dict[str, list[dict]]:
     if not held:
         print("csd: no accepted labels in the held-out episodes: no learning curve (--eval_every ignored)")
         return {}
-    from csd_eval import curve_samples  # csd_eval imports this module
+    from analysis.csd_eval import curve_samples  # csd_eval imports this module
     samples = curve_samples(ds, items, held, cfg)
     print(f"csd: learning curve every {cfg.eval_every} steps on {len(samples['heldout'])} held-out + "
           f"{len(samples['train'])} training frames")
@@ -487,7 +487,7 @@ def curve_frames(cfg: CSDConfig, ds, items, held) -> dict[str, list[dict]]:
 def curve_point(vlm, processor, ds, samples, cfg: CSDConfig, device, step: int, log_path: Path) -> dict:
     """One point of the learning curve -> metrics.jsonl: held-out and training micro accuracy, scored as App. B
     scores (csd_eval.sample_accuracy). The RNG is forked (training does not see it) and train mode restored."""
-    from csd_eval import sample_accuracy
+    from analysis.csd_eval import sample_accuracy
     t0 = time.time()
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         acc = sample_accuracy(vlm, processor, ds, samples, cfg, device)
@@ -511,7 +511,7 @@ def log_step(log_path: Path, step: int, loss, gnorm, lr: float, t0: float, c0: f
 
 
 def train(cfg: CSDConfig) -> Path:
-    rank, world, device = launch.init_distributed(cfg.device)
+    rank, world, device = runtime.init_distributed(cfg.device)
     if cfg.dataset == data.DEFAULT_DATASET and rank == 0:
         data.ensure_embedded_dataset(cfg.dataset)
     if world > 1:
@@ -537,7 +537,7 @@ def train(cfg: CSDConfig) -> Path:
     t0, c0, step, done = time.time(), time.process_time(), start, start
     bar = tqdm(range(start, cfg.steps), desc="csd", unit="step", disable=rank > 0, initial=start, total=cfg.steps)
     postfix = {}
-    with launch.sigterm_as_interrupt():  # a scheduler's preemption saves like Ctrl-C
+    with runtime.sigterm_as_interrupt():  # a scheduler's preemption saves like Ctrl-C
         try:
             for step in bar:
                 for grp in opt.param_groups:
@@ -579,11 +579,11 @@ def main(argv=None):
     cfg, given = parse_config(argv)
     try:
         if cfg.eval:
-            from csd_eval import evaluate  # App. B lives in csd_eval.py, which imports this module
+            from analysis.csd_eval import evaluate  # App. B lives in csd_eval.py, which imports this module
             return evaluate(cfg, given)
         out = train(cfg)
         if cfg.eval_after and int(os.environ.get("RANK", "0")) == 0:
-            from csd_eval import evaluate
+            from analysis.csd_eval import evaluate
             return evaluate(dataclasses.replace(cfg, eval=str(out)), given)
     except data.DatasetError as e:  # one line naming the file and the feature, not a traceback
         raise SystemExit(f"csd.py: {e}") from None

@@ -563,7 +563,7 @@ def ensure_embedded_dataset(path: str | Path = DEFAULT_DATASET) -> Path:
     if (path / "meta/info.json").exists():
         return path
     print(f"embedded dataset {path} is missing: recording it with the defaults (a few minutes)")
-    import record  # record.py imports this module
+    from sim import record  # record.py imports this module
     return record.record(str(path))
 
 

@@ -40,7 +40,7 @@ Choices where the paper is silent (named, with their source):
 - held-out diagnostics use the last `holdout_frac` of the episodes (data.split_episodes); the
   policy trains on the rest. `--holdout_frac 0` trains on every episode and then reports the
   diagnostic on training frames (labelled as such).
-- data order is a pure function of (seed, step, rank) (launch.StepBatchSampler): epoch e is a permutation seeded by
+- data order is a pure function of (seed, step, rank) (runtime.StepBatchSampler): epoch e is a permutation seeded by
   (seed, e), step k of the epoch takes its k-th global batch and rank r its r-th slice; the
   model's random draws (tau, eps, z noise, dropout) are seeded by (seed, step, rank). So a
   resumed run repeats an uninterrupted one exactly on CPU (same thread count), and the order
@@ -71,9 +71,9 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-import augment
+from xsvla import augment
 import data
-import launch
+from xsvla import runtime
 import model
 
 # ----------------------------------------------------------------------------- config
@@ -405,7 +405,7 @@ class Trainer:
         klw = kl_weight_at(step, cfg.kl_weight, cfg.kl_warmup_steps)
         for g in self.opt.param_groups:
             g["lr"] = lr
-        torch.manual_seed(launch.step_seed(cfg.seed, step, self.rank))
+        torch.manual_seed(runtime.step_seed(cfg.seed, step, self.rank))
         batch["images"] = augment.random_shift(batch["images"], cfg.random_shift)
         with self.autocast():
             loss, m = self.net(batch, kl_weight=klw)
@@ -451,8 +451,8 @@ class Trainer:
 
     def run(self, stop: int):
         cfg = self.cfg
-        sampler = launch.StepBatchSampler(len(self.train_ds), cfg.batch_size, cfg.seed, self.step, stop, self.rank, self.world)
-        loader = iter(launch.make_loader(self.train_ds, sampler, cfg.num_workers, self.device))
+        sampler = runtime.StepBatchSampler(len(self.train_ds), cfg.batch_size, cfg.seed, self.step, stop, self.rank, self.world)
+        loader = iter(runtime.make_loader(self.train_ds, sampler, cfg.num_workers, self.device))
         fh = self.open_metrics()
         bar = tqdm(total=stop, initial=self.step, desc="lfm", unit="step", disable=self.rank != 0, dynamic_ncols=True)
         self.policy.train()
@@ -558,7 +558,7 @@ def diagnose(cfg: TrainConfig, overrides: dict) -> dict:
     """`--diagnose`: the z diagnostic of evaluate() for an existing checkpoint, on the run's held-out frames."""
     if not (Path(cfg.out) / TRAIN_STATE).is_file():
         raise SystemExit(f"--diagnose: {cfg.out} is not an lfm.py checkpoint (no {TRAIN_STATE}); pass it with --out")
-    trainer = setup(cfg, overrides, 0, 1, launch.resolve_device(cfg.device))
+    trainer = setup(cfg, overrides, 0, 1, runtime.resolve_device(cfg.device))
     res = {"checkpoint": cfg.out, "step": trainer.step, "split": "heldout" if cfg.holdout_frac > 0 else "train",
            "frames": sum(len(i) for i in trainer.eval_set[1]), **trainer.held_out_eval()}
     print(json.dumps(res))
@@ -573,9 +573,9 @@ def main(argv=None):
         raise SystemExit(f"lfm.py: {e}") from None
     if cfg.diagnose:
         return diagnose(dataclasses.replace(cfg, resume=True), overrides)
-    rank, world, device = launch.init_distributed(cfg.device, cfg.threads, cfg.num_workers)
+    rank, world, device = runtime.init_distributed(cfg.device, cfg.threads, cfg.num_workers)
     try:
-        with launch.sigterm_as_interrupt():
+        with runtime.sigterm_as_interrupt():
             trainer = setup(cfg, overrides, rank, world, device)
             stop = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
             if trainer.step >= stop:

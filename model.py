@@ -48,7 +48,7 @@ the second is padding, state s, latent z, 2 action tokens a1 a2 (rows attend to 
 
 Shape letters: B batch, N cameras, S chunk (suffix tokens), P prefix tokens, L instruction tokens, D VLM width,
 E expert width, A action_dim, Z latent_dim, Hq/Hk query/key-value heads, hd head dim.
-Run: `python -m pytest tests/test_model.py`, `python bench.py --preset tiny`.
+Run: `python -m pytest tests/test_model.py`, `python -m analysis.bench --preset tiny`.
 """
 import argparse
 import json
@@ -65,7 +65,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from transformers import SmolVLMConfig, SmolVLMForConditionalGeneration
 
-from backbone import PAPER_VLM, load_processor, load_vlm
+from xsvla.backbone import PAPER_VLM, load_processor, load_vlm
 
 # ----------------------------------------------------------------------------------------------- config
 @dataclass

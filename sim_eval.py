@@ -48,8 +48,8 @@ Protocol (choices where the paper is silent, with their source):
 - 95 % interval: Wilson score interval on the suite's successes (episodes pooled across tasks).
 
 Results JSON: --json, default runs/sim_eval/<suite>_<policy>.json; its format, schema and checks live in
-sim_results.py (RESULTS_SCHEMA, validate_results); results.py reads these files into the README's tables.
-Videos (--video_dir): sim_video.py.
+sim/results_format.py (RESULTS_SCHEMA, validate_results); results.py reads these files into the README's tables.
+Videos (--video_dir): sim/video.py.
 
 Run:
     python sim_eval.py --ckpt lfm.ckpt                                   # all four tabletop suites, 10 ep/task
@@ -81,12 +81,12 @@ import torch
 from tqdm import tqdm
 
 import data
-import expert
-import launch
-import tabletop
-from libero_env import LIBERO_STEP_LIMITS, LiberoEnv, import_libero, libero_task_names
-from sim_results import EPISODE_OPTIONAL, EPISODE_SCHEMA, approach_summary, format_table, validate_results, wilson
-from sim_video import EpisodeVideo, contact_sheet
+from sim import expert
+from xsvla import runtime
+from sim import tabletop
+from sim.libero_env import LIBERO_STEP_LIMITS, LiberoEnv, import_libero, libero_task_names
+from sim.results_format import EPISODE_OPTIONAL, EPISODE_SCHEMA, approach_summary, format_table, validate_results, wilson
+from sim.video import EpisodeVideo, contact_sheet
 
 POLICIES = ("model", "expert", "random")
 
@@ -439,7 +439,7 @@ def run_local(cfg: EvalConfig, jobs: list[dict], desc: str = "eval") -> list[dic
     bar = tqdm(total=len(jobs), desc=desc, unit="ep", disable=cfg.quiet)
     pool = None
     try:
-        with launch.sigterm_as_interrupt():
+        with runtime.sigterm_as_interrupt():
             if cfg.workers > 1:
                 pool = mp.get_context("spawn").Pool(cfg.workers, _pool_init, (dataclasses.asdict(cfg),))
                 chunk = max(1, min(cfg.episodes_per_task, len(jobs) // (2 * cfg.workers)))  # whole tasks where possible

@@ -2,7 +2,7 @@
 import numpy as np
 import torch
 
-import augment
+from xsvla import augment
 
 
 def test_hflip():

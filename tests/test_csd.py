@@ -13,9 +13,9 @@ import pytest
 import torch
 
 import csd
-import csd_eval
+from analysis import csd_eval
 import data
-import teacher
+from xsvla import teacher
 
 
 # ----------------------------------------------------------------------------- fixtures
@@ -48,7 +48,7 @@ def tiny_ds(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def student():
-    import backbone
+    from xsvla import backbone
     return backbone.load_vlm("tiny", extra_corpus=[csd.TRAIN_PROMPT])
 
 
@@ -309,7 +309,7 @@ def test_two_steps_then_resume_matches_four_straight(tiny_ds, trained, tmp_path)
     ckpt = trained
     assert (ckpt / "config.json").exists() and (ckpt / "model.safetensors").exists()
     assert json.loads((ckpt / "csd_config.json").read_text())["step"] == 4
-    import backbone
+    from xsvla import backbone
     vlm, proc = backbone.load_vlm(str(ckpt))  # Hugging Face layout: loads back with from_pretrained
     assert proc.tokenizer("center")["input_ids"]
     with pytest.raises(SystemExit):

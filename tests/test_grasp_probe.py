@@ -6,7 +6,7 @@ import pytest
 import torch
 
 import data
-import grasp_probe
+from analysis import grasp_probe
 import lfm
 from synthetic import write_random_dataset
 
@@ -45,7 +45,7 @@ def test_probe_counts_every_phase_frame_and_repeats(tmp_path):
 
 
 def test_handover_counts_the_grasps_the_policy_takes_over(tmp_path):
-    import record
+    from sim import record
     ds = str(record.record(str(tmp_path / "demos"), suite="tabletop_spatial", episodes_per_task=1, workers=0,
                            image_size=16))
     lfm.main(["--smoke", "--dataset", ds, "--out", str(tmp_path / "p.ckpt"), "--threads", "1", "--no_latent"])

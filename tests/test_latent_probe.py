@@ -10,7 +10,7 @@ import torch
 from PIL import Image
 
 import data
-import latent_probe as lp
+from analysis import latent_probe as lp
 import lfm
 import model
 from synthetic import write_random_dataset

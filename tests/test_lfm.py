@@ -11,9 +11,9 @@ import pytest
 import torch
 
 import data
-import launch
+from xsvla import runtime
 import lfm
-import backbone
+from xsvla import backbone
 import model
 from synthetic import write_random_dataset
 
@@ -76,7 +76,7 @@ def test_named_budgets_set_steps_and_the_kl_warmup():
 
 
 def test_bool_flags_parse_as_in_csd_and_bench():
-    import bench
+    from analysis import bench
     assert lfm.parse_args(["--no_latent"])[0].no_latent is True
     assert lfm.parse_args(["--no_latent", "false"])[0].no_latent is False
     assert bench.parse_args(["--train"]).train is True and bench.parse_args(["--train", "0"]).train is False
@@ -87,12 +87,12 @@ def test_bool_flags_parse_as_in_csd_and_bench():
 
 
 def test_sampler_is_a_pure_function_of_seed_step_rank():
-    a = launch.StepBatchSampler(20, 3, seed=1, start=0, stop=6)
-    b = launch.StepBatchSampler(20, 3, seed=1, start=4, stop=6)
+    a = runtime.StepBatchSampler(20, 3, seed=1, start=0, stop=6)
+    b = runtime.StepBatchSampler(20, 3, seed=1, start=4, stop=6)
     assert list(a)[4:] == list(b)
     epoch0 = sum(list(a)[:6], [])
     assert len(set(epoch0)) == 18  # no frame twice within an epoch
-    r0, r1 = (launch.StepBatchSampler(20, 3, seed=1, start=0, stop=3, rank=r, world=2) for r in (0, 1))
+    r0, r1 = (runtime.StepBatchSampler(20, 3, seed=1, start=0, stop=3, rank=r, world=2) for r in (0, 1))
     for x, y in zip(r0, r1):
         assert not set(x) & set(y)  # ranks see disjoint shards
 

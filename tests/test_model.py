@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-import backbone
+from xsvla import backbone
 import model as M
 
 TINY_TOKENIZER_SHA256 = "57ad23fe3126d2076ff222632e9eb99737ec1c2cc8aedae5b375643d7437b559"  # tokenizers 0.23.3

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 import data
-import expert
-import record
-import tabletop
+from sim import expert
+from sim import record
+from sim import tabletop
 
 
 def test_record_reads_back_frame_exact(tmp_path):

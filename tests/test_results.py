@@ -6,9 +6,9 @@ import statistics
 import pytest
 from PIL import Image
 
-import results
+from analysis import results
 import sim_eval
-import sim_results
+from sim import results_format
 
 REASONS = ("wrong_object", "nothing_grasped", "dropped", "timeout")  # timeout counts as "other"
 
@@ -28,7 +28,7 @@ def sim_json(successes: dict[str, int], train_config: dict | None = None, n: int
     if grasp:  # newer still: successes lifted it; failures cycle through the other stages; the long suite is push
         for ep in eps:
             pick = ep["suite"] != "tabletop_long"
-            ep["grasp"] = None if not pick else "lifted" if ep["success"] else sim_results.GRASP_STAGES[ep["episode"] % 4]
+            ep["grasp"] = None if not pick else "lifted" if ep["success"] else results_format.GRASP_STAGES[ep["episode"] % 4]
             ep["low_cm"] = None if not pick or ep["grasp"] == "far" else 5.0 + ep["episode"]
             if let_go:  # newest: episode 7's pinch let go
                 ep["let_go"] = None if not pick else ep["grasp"] == "pinched" and ep["episode"] == 7
@@ -36,7 +36,7 @@ def sim_json(successes: dict[str, int], train_config: dict | None = None, n: int
     config = {"command": "sim_eval.py --ckpt lfm.ckpt --json results/sim/x.json", "eval": dataclasses.asdict(cfg),
               "world_size": 1, "versions": {}, "checkpoint": ckpt}
     out = sim_eval.summarize(cfg, eps, config, {"wall_s": 120.0})
-    sim_results.validate_results(out)
+    results_format.validate_results(out)
     return out
 
 
@@ -154,7 +154,7 @@ def test_approach_table_only_for_files_that_record_it(tree):
     d = sim_json(ALL, TRAIN, approach=True)
     d["suites"]["tabletop_goal"]["approach"]["none"] += 1
     with pytest.raises(ValueError, match="approach: does not count every episode"):
-        sim_results.validate_results(d)
+        results_format.validate_results(d)
 
 
 def test_grasp_table_counts_the_pick_episodes_stage_by_stage(tree):
@@ -188,11 +188,11 @@ def test_grasp_table_counts_the_pick_episodes_stage_by_stage(tree):
     d = sim_json(ALL, TRAIN, approach=True, grasp=True)
     d["suites"]["tabletop_goal"]["approach"]["grasp"]["far"] += 1
     with pytest.raises(ValueError, match="grasp: does not count every pick episode"):
-        sim_results.validate_results(d)
+        results_format.validate_results(d)
     d = sim_json(ALL, TRAIN, approach=True, grasp=True, let_go=True)
     d["suites"]["tabletop_goal"]["approach"]["pinched_let_go"] += 1
     with pytest.raises(ValueError, match="pinched_let_go: disagrees"):
-        sim_results.validate_results(d)
+        results_format.validate_results(d)
 
 
 def test_failure_fractions_add_up(tree):

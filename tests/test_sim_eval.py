@@ -9,12 +9,12 @@ import pytest
 import torch
 
 import data
-import libero_env
-import record
+from sim import libero_env
+from sim import record
 import sim_eval
-import sim_results
-import sim_video
-import tabletop
+from sim import results_format
+from sim import video
+from sim import tabletop
 
 HAVE_LIBERO = importlib.util.find_spec("libero") is not None
 libero = pytest.mark.skipif(not HAVE_LIBERO, reason="LIBERO not installed (pip install -r requirements-libero.txt)")
@@ -56,7 +56,7 @@ def test_expert_scores_high_and_results_validate(tmp_path):
         assert ep["success"] == (ep["reason"] == "none")
     assert out["config"]["eval"]["policy"] == "expert" and out["config"]["checkpoint"] is None
     assert out["timing"]["steps"] == sum(ep["steps"] for ep in episodes(out)) and out["timing"]["sim_s"] > 0
-    sim_results.validate_results(out)
+    results_format.validate_results(out)
     for path, value in ((("suites", "tabletop_goal", "ci95"), [0.0, 0.5]),  # no longer brackets the success
                         (("suites", "tabletop_long", "tasks", 0, "results", 1, "steps"), "12"),
                         (("average",), 0.1), (("suites", "tabletop_object", "failures"), {"other": 5})):
@@ -66,7 +66,7 @@ def test_expert_scores_high_and_results_validate(tmp_path):
             node = node[key]
         node[path[-1]] = value
         with pytest.raises(ValueError, match="^results"):
-            sim_results.validate_results(bad)
+            results_format.validate_results(bad)
 
 
 def test_demo_layouts_replay_the_recorded_layouts(tmp_path):
@@ -199,17 +199,17 @@ def test_videos_and_contact_sheet(tmp_path):
     for ep in episodes(out):
         with av.open(str(tmp_path / "vid" / "tabletop_goal" / f"task08_ep{ep['episode']:02d}.mp4")) as c:
             frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
-        assert len(frames) == ep["steps"] + sim_video.EpisodeVideo.FPS  # every step + 1 s showing the outcome
-        assert frames[0].shape == (256 + sim_video.EpisodeVideo.BAND, 512, 3)
+        assert len(frames) == ep["steps"] + video.EpisodeVideo.FPS  # every step + 1 s showing the outcome
+        assert frames[0].shape == (256 + video.EpisodeVideo.BAND, 512, 3)
     from PIL import Image
     sheet = Image.open(tmp_path / "vid" / "tabletop_goal_contact_sheet.png")
     assert sheet.size[0] == 2 * 256 and sheet.size[1] > 100
 
 
 def test_wilson_interval_and_clear_errors(tmp_path):
-    assert sim_results.wilson(10, 10) == (pytest.approx(0.7225, abs=1e-4), 1.0)
-    assert sim_results.wilson(0, 10) == (0.0, pytest.approx(0.2775, abs=1e-4))
-    lo, hi = sim_results.wilson(5, 10)
+    assert results_format.wilson(10, 10) == (pytest.approx(0.7225, abs=1e-4), 1.0)
+    assert results_format.wilson(0, 10) == (0.0, pytest.approx(0.2775, abs=1e-4))
+    lo, hi = results_format.wilson(5, 10)
     assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
     with pytest.raises(SystemExit, match="--suite 'tabletop_foo': unknown"):
         sim_eval.main(["--suite", "tabletop_foo"])

@@ -3,9 +3,9 @@ target_center annotation. Run: python -m pytest tests/test_tabletop.py -x -q"""
 import numpy as np
 import pytest
 
-import expert as E
-import sim_results
-import tabletop as T
+from sim import expert as E
+from sim import results_format
+from sim import tabletop as T
 
 
 def run(env, policy, steps=None):
@@ -148,7 +148,7 @@ def test_grasp_stage_says_how_far_the_grasp_got(change, stage):
         return a
     both, pinched = [0], [0]
     run(env, policy, steps=120)
-    assert env.approach()["grasp"] == stage and T.GRASP_STAGES == sim_results.GRASP_STAGES  # the results format's copy
+    assert env.approach()["grasp"] == stage and T.GRASP_STAGES == results_format.GRASP_STAGES  # the results format's copy
     assert (env.approach()["low_cm"] > 10.5) == (change in ("stay_high", "on_top"))
     assert (both[0] > 0) == (change in ("on_top", "let_go", None))  # on its top, both fingers did touch it
     assert env.approach()["let_go"] == (change == "let_go")

@@ -22,9 +22,9 @@ descents onto an object end an offset drawn uniformly from [-d, d] m along the f
 grasp_offset; stored per episode as `grasp_offset`), so off-centre pinches that are held appear in the data.
 Default 0: centred, the recording behind the README's default figures.
 
-    python record.py --suite all --episodes_per_task 10 --out demos/tabletop --workers 2
-    python record.py --suite tabletop_spatial --episodes_per_task 10 --styles right_mid --out demos/spatial100_1op
-    python record.py --suite tabletop_spatial --episodes_per_task 10 --grasp_jitter 0.04 --out demos/spatial100_aim4
+    python -m sim.record --suite all --episodes_per_task 10 --out demos/tabletop --workers 2
+    python -m sim.record --suite tabletop_spatial --episodes_per_task 10 --styles right_mid --out demos/spatial100_1op
+    python -m sim.record --suite tabletop_spatial --episodes_per_task 10 --grasp_jitter 0.04 --out demos/spatial100_aim4
 """
 from __future__ import annotations
 
@@ -68,7 +68,7 @@ class RecordConfig:
 
     def style_ids(self) -> tuple[int, ...]:
         """--styles as operator ids; "all" = every style (the default multi-operator recording)."""
-        from tabletop import EXPERT_STYLES
+        from sim.tabletop import EXPERT_STYLES
         if self.styles == "all":
             return tuple(range(len(EXPERT_STYLES)))
         ids = []
@@ -121,8 +121,8 @@ def close_envs(envs) -> None:
 
 def _record_one(job: dict) -> dict:
     """Run one scripted demonstration; frames hold PNG bytes (encoded here, in the worker)."""
-    import expert
-    import tabletop
+    from sim import expert
+    from sim import tabletop
     key = (job["suite"], job["task_id"], job["image_size"])
     if key not in _ENVS:
         _ENVS[key] = tabletop.make_env(job["suite"], job["task_id"], image_size=job["image_size"])
@@ -155,7 +155,7 @@ def _record_one(job: dict) -> dict:
 def record_jobs(cfg: RecordConfig) -> list[dict]:
     """Episodes in recording order: repetition-major, so every task recurs every 40 episodes
     and the held-out tail of split_episodes covers every task; styles rotate across both."""
-    import tabletop
+    from sim import tabletop
     suites = list(tabletop.SUITES) if cfg.suite == "all" else [cfg.suite]
     bad = [s for s in suites if s not in tabletop.SUITES]
     if bad:
@@ -174,7 +174,7 @@ def record(out: str = DEFAULT_DATASET, suite: str = "all", episodes_per_task: in
            seed: int = 0, workers: int = 2, image_size: int = 128, styles: str = "all",
            action_noise: float = 0.0, grasp_jitter: float = 0.0) -> Path:
     """Record scripted multi-style demonstrations into a LeRobot v3.0 dataset; keep successes only."""
-    import tabletop
+    from sim import tabletop
     cfg = RecordConfig(out, suite, episodes_per_task, seed, workers, image_size, styles, action_noise, grasp_jitter)
     out_path = Path(cfg.out)
     if (out_path / "meta/info.json").exists():

@@ -18,9 +18,9 @@ grasps or a reaction to states the demonstrations never show. Method (numbered a
   and the policy takes over at the first pinch for --handover_steps steps: how often does it let go of a grasp
   it did not make, as a function of how far off centre that grasp is?
 
-    python grasp_probe.py --ckpt lfm.ckpt --dataset demos/tabletop
-    python grasp_probe.py --ckpt runs/spatial100.ckpt --dataset demos/spatial100 --dz 0.03 --json probe.json
-    python grasp_probe.py --ckpt runs/spatial100.ckpt --dataset demos/spatial100 --handover 0.03
+    python -m analysis.grasp_probe --ckpt lfm.ckpt --dataset demos/tabletop
+    python -m analysis.grasp_probe --ckpt runs/spatial100.ckpt --dataset demos/spatial100 --dz 0.03 --json probe.json
+    python -m analysis.grasp_probe --ckpt runs/spatial100.ckpt --dataset demos/spatial100 --handover 0.03
 """
 import argparse
 import dataclasses
@@ -109,8 +109,8 @@ def probe(cfg: ProbeConfig) -> dict:
 def handover(cfg: ProbeConfig) -> dict:
     """--handover: the expert pinches, the policy holds (or not); counts over the recorded layouts."""
     import sim_eval
-    import tabletop
-    from expert import ScriptedExpert
+    from sim import tabletop
+    from sim.expert import ScriptedExpert
     policy = sim_eval.ModelPolicy(sim_eval.load_checkpoint(cfg.ckpt, "cpu"))
     eps = data.LeRobotDataset(cfg.dataset).episodes
     if not eps or "seed" not in eps[0]:

@@ -32,11 +32,11 @@ import torch
 from tqdm import tqdm
 
 import data
-import launch
+from xsvla import runtime
 from csd import (LABELS, CSDConfig, encode, load_student, parse_label, prepare_labels,
                  student_prompt, tiny_corpus)
-from csd_report import baseline_label, run_md
-from teacher import quantize
+from analysis.csd_report import baseline_label, run_md
+from xsvla.teacher import quantize
 
 
 def make_manifests(ds, held: list[tuple[int, str]], cfg: CSDConfig) -> dict[str, list[dict]]:
@@ -240,7 +240,7 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
         raise SystemExit(f"--eval {ckpt}: not a checkpoint folder (no config.json)")
     saved = json.loads((ckpt / "csd_config.json").read_text()) if (ckpt / "csd_config.json").exists() else {}
     cfg = dataclasses.replace(cfg, **{k: saved[k] for k in FROM_CHECKPOINT if k in saved and k not in (given or {})})
-    device = launch.resolve_device(cfg.device)
+    device = runtime.resolve_device(cfg.device)
     ds = data.LeRobotDataset(cfg.dataset, required_features=[cfg.image_key])
     store, _, held = prepare_labels(cfg, ds, device)
     if not held:

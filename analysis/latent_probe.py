@@ -42,8 +42,8 @@ Method (numbered as it runs):
      -> <out>/latent.png (800 x 800).
   6. <out>/latent.json (keys in `write_results`) and a one-paragraph summary on stdout.
 
-    python latent_probe.py --ckpt lfm.ckpt                     # -> results/latent/latent.json, latent.png
-    python latent_probe.py --ckpt lfm.ckpt --stride 1 --seed 1 --out results/latent_s1
+    python -m analysis.latent_probe --ckpt lfm.ckpt                     # -> results/latent/latent.json, latent.png
+    python -m analysis.latent_probe --ckpt lfm.ckpt --stride 1 --seed 1 --out results/latent_s1
 """
 from __future__ import annotations
 
@@ -332,7 +332,7 @@ def main(argv: list[str] | None = None) -> dict:
     ep_ids = lambda idx: [int(ds.episodes[episodes[i]]["episode_index"]) for i in idx]
     res = results(probes, enc, y, train_mask, names, ev, cfg, tc) | {
         "n_episodes_train": len(tr_idx), "n_episodes_test": len(te_idx),
-        "command": " ".join(["python", "latent_probe.py", *argv]), "split": split, "dataset": str(ds.root),
+        "command": " ".join(["python", "-m", "analysis.latent_probe", *argv]), "split": split, "dataset": str(ds.root),
         "episodes_train": ep_ids(tr_idx), "episodes_test": ep_ids(te_idx), "png": str(out / "latent.png")}
     write_results(res, out)  # 6.
     print(summary(res))

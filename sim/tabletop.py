@@ -31,9 +31,9 @@ Choices (the paper is silent):
   phases, so it closes the fingers above or beside the object and rarely grasps (`--expert` prints its success).
 
 Run:
-    python tabletop.py --list
-    python tabletop.py --expert --suite all --episodes 5 --seed 0
-    python tabletop.py --bench
+    python -m sim.tabletop --list
+    python -m sim.tabletop --expert --suite all --episodes 5 --seed 0
+    python -m sim.tabletop --bench
 """
 import argparse
 import dataclasses
@@ -48,7 +48,7 @@ import gymnasium
 import mujoco
 import numpy as np
 
-from tabletop_tasks import COLORS, GOAL_LAYOUT, SUITES  # the 40 tasks, as data
+from sim.tabletop_tasks import COLORS, GOAL_LAYOUT, SUITES  # the 40 tasks, as data
 
 NUM_INIT_STATES = 50
 CONTROL_HZ = 20
@@ -487,7 +487,7 @@ def make_env(suite, task_id, image_size=128, render=True):
 # ----------------------------------------------------------------------------- bench, CLI
 def bench(steps=400, image_size=128):
     """Control steps per second in one process (wall clock and CPU time), without and with both cameras."""
-    from expert import ScriptedExpert
+    from sim.expert import ScriptedExpert
     out = {}
     for render in (False, True):
         env = make_env("tabletop_long", 0, image_size=image_size, render=render)
@@ -545,7 +545,7 @@ def main(argv=None):
     if cfg.expert:
         from tqdm import tqdm
 
-        from expert import check_expert
+        from sim.expert import check_expert
         with tqdm(total=sum(len(SUITES[s]) for s in suites) * cfg.episodes, desc="expert") as bar:
             result = {s: check_expert(s, cfg.episodes, cfg.seed, bar) for s in suites}
         print(json.dumps(result))

@@ -8,8 +8,8 @@ prompts and a label), both precisions. matmul_tflops and load_avg_1min say how b
 Random weights (`pretrained=False`), so `--preset paper` needs no download. The last line printed is one JSON
 object.
 
-Run: python bench.py --preset tiny      python bench.py --preset paper --repeats 3
-     python bench.py --preset tiny --csd tiny64w
+Run: python -m analysis.bench --preset tiny      python -m analysis.bench --preset paper --repeats 3
+     python -m analysis.bench --preset tiny --csd tiny64w
 """
 import argparse
 import json
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import torch
 
-import backbone
+from xsvla import backbone
 import model as M
 
 

@@ -5,14 +5,14 @@ It reads privileged simulator state (object poses), so it is the demonstrator an
 policy under test. record.py records it into the LeRobot dataset; sim_eval.py runs it as `--policy expert`.
 
 Run (the CLI lives in tabletop.py):
-    python tabletop.py --expert --suite all --episodes 5 --seed 0
+    python -m sim.tabletop --expert --suite all --episodes 5 --seed 0
 """
 import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
-from tabletop import (ACTION_SCALE_M, ACTION_SCALE_YAW, EXPERT_STYLES, GRASP_Z, HALF, PLATE_H, SUITES,
+from sim.tabletop import (ACTION_SCALE_M, ACTION_SCALE_YAW, EXPERT_STYLES, GRASP_Z, HALF, PLATE_H, SUITES,
                       make_env)
 
 # ----------------------------------------------------------------------------- operator styles and waypoints

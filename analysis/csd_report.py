@@ -60,7 +60,7 @@ def by_suite_md(per_task: dict, baseline: str) -> list[str]:
         for v in per_task.get(key, []):
             g = groups.setdefault(v.get("suite") or v["task"], {}).setdefault(key, [0, 0])
             g[0], g[1] = g[0] + v["correct"], g[1] + v["n"]
-    from tabletop_tasks import SUITES  # the embedded suites in their own order, then any other group as seen
+    from sim.tabletop_tasks import SUITES  # the embedded suites in their own order, then any other group as seen
     order = sorted(groups, key=lambda s: list(SUITES).index(s) if s in SUITES else len(SUITES))
     acc = lambda g: f"{g[0]}/{g[1]} ({100 * g[0] / g[1]:.1f} %)" if g and g[1] else "-"
     rows = [[s, str(groups[s]["model"][1]), acc(groups[s]["model"]), acc(groups[s].get("untrained"))]
