@@ -574,7 +574,7 @@ def ensure_embedded_dataset(path: str | Path = DEFAULT_DATASET) -> Path:
                              f"delete it to re-record, or pass it with --dataset to train on it anyway")
         return path
     print(f"embedded dataset {path} is missing: recording it with the defaults (a few minutes)")
-    import record  # record.py imports this module
+    from sim import record  # record.py imports this module
     return record.record(str(path))
 
 
