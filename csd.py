@@ -1,51 +1,47 @@
-"""Stage 1 of XS-VLA: Coarse-Grained Spatial Distillation (CSD) — teachers, labels, student, diagnostics.
+"""Stage 1 of XS-VLA: Coarse-Grained Spatial Distillation (CSD) — teacher labels, the student, its learning curve.
 
-Implements Method §Stage 1, App. A.1 and App. B of the paper (its values as it states them):
+Implements Method §Stage 1 and App. A.1 of the paper (its values as it states them):
 1. a teacher gives the image-plane center (x, y) in [0, 1000] and a confidence c of the object to manipulate
    next; annotations with c >= 0.5 are kept;
 2. the center is quantised to the 3x3 vocabulary: r = min(floor(3y/1001), 2), q = min(floor(3x/1001), 2);
 3. the student VLM (full model with its LM head) learns the label by teacher-forced cross-entropy on the label
    tokens only, L_CSD = -1/L sum_j log p(s_j | I, l, s_<j), label smoothing 0.1; episodes split 80/20, every
    5th training frame, capped sqrt inverse-frequency sampling, flip with left/right swap, photometric jitter;
-4. `--eval CKPT` scores a checkpoint on the held-out episodes (natural manifest: 500 frames, seed 42; balanced:
-   100 per class with >= 100 frames, seed 43) against the majority baseline and the untrained model; that
-   code (App. B) is csd_eval.py, which this file calls;
-5. the learning curve: every `--eval_every` steps (and at the last) the same scoring on a fixed subset of that
-   natural manifest and as many training frames -> {"heldout_micro", "train_micro"} records in metrics.jsonl.
+4. the learning curve: every `--eval_every` steps (and at the last) App. B's scoring (greedy generation, the
+   leading-label parser, micro accuracy) on a fixed subset of App. B's natural manifest (500 held-out frames,
+   seed 42) and as many training frames -> {"heldout_micro", "train_micro"} records in metrics.jsonl.
+The full App. B diagnostics of a checkpoint (both manifests, the majority baseline, the untrained model, per-task
+and per-class tables) are analysis/csd_eval.py.
 
-Teachers (teacher.py, with the 3x3 vocabulary and the label store's filling): `oracle` (default) reads the
-simulator's recorded annotation.target_center / target_visible (ground truth standing in for a VLM;
-`--teacher_noise p` replaces a fraction p of labels with a wrong one, as a real teacher errs: the paper's agreed
-with humans 72 % of the time); a hub id or folder runs Qwen3-VL.
+Teachers (xsvla/teacher.py, with the 3x3 vocabulary and the label store): `oracle` (default) reads the simulator's
+recorded annotation.target_center / target_visible (ground truth standing in for a VLM; `--teacher_noise p`
+replaces a fraction p of labels with a wrong one, as a real teacher errs: the paper's agreed with humans 72 % of
+the time); a hub id or folder runs Qwen3-VL.
 
-Presets: `--preset auto` (default) is `tiny` for `--vlm tiny` and `paper` otherwise. `paper` is App. A.1 exactly
-(AdamW 1e-4 / 1e-2, batch 4, grad norm 10, 10,000 steps, checkpoint every 2,000, vision frozen, constant lr). `tiny`
-changes the budget for a CPU and says so at start: fewer steps, a bigger batch, lr 3e-4 with 100 warmup steps and
-cosine decay (in a pre-project probe lr 1e-3 without warmup collapsed a tiny student to the label prior); the vision
-tower is trained, not frozen, because a random-init tower has nothing to preserve; and half of the training samples
-carry App. B's eval prompt instead of the training prompt (`--eval_prompt_frac 0.5`), because a student with no
-language pretraining does not carry a label from one prompt to another (measured: 81 % on training frames with the
-training prompt, 48 % with the eval prompt). `tiny_1h` is the same with 12,000 steps. Both score the learning curve
-every 500 steps (`paper`: every 2,000, with each checkpoint) on 128 + 128 frames, not 200 + 200: measured on 2
-shared CPU cores (csd.ckpt, one thread), 200 + 200 took 8 s, 3.5-4 % of a 500-step interval; 128 + 128 ~4 s.
-Training runs under bf16 autocast on CUDA and for `paper` on a CPU with bf16 matmuls (AMX), in fp32 for the tiny
-presets on CPU (`--dtype`; the rule is model.use_bf16, shared with lfm.py); evaluation and the curve run in fp32.
+Presets: the fields' defaults are App. A.1 (`paper`). `--preset auto` (default) is `tiny` for `--vlm tiny` and
+`paper` otherwise. `tiny` is a CPU budget and prints what it changes at start: 3,000 steps, batch 16, lr 3e-4 with
+100 warmup steps and cosine decay to 10 %, the vision tower trained (a random-init tower has nothing to preserve),
+half of the training samples on App. B's eval prompt (a student with no language pretraining does not carry a
+label from one prompt to another), the curve every 500 steps on 128 + 128 frames. `tiny_1h` is the same with
+12,000 steps. `--smoke`: a few steps in seconds, then save. Why each change: docs/EXPERIMENTS.md. Training runs
+under bf16 autocast on CUDA and for `paper` on a CPU with bf16 matmuls (runtime.use_bf16, shared with lfm.py),
+in fp32 otherwise; the curve runs in fp32.
 
-Choices where the paper is silent (the teacher's are in teacher.py): the teacher labels only the frames CSD
-uses (training frames at the stride, every held-out frame); the training prompt is "The robot needs to <instruction>. " + the paper's
-localisation prompt, after the image, in the model's chat template; the label tokens are " " + label with no
-end token (which is why the paper's student copies prompt text after its label); a flipped frame also swaps
-the words left/right in its instruction ("the cube left of the plate" would otherwise name another cube);
-`--image_only` asks "What does this image show?" and trains on the fixed answer "robot manipulation" (App.
-ablation: same images, no instruction, no position); for `--vlm tiny` the tokenizer also learns the prompts and
-the dataset's instructions (backbone.load_vlm's extra_corpus; the checkpoint carries it); each batch runs as two
-forward passes, its rows grouped by length (`length_groups`: the same loss and gradient, without padding the
-training prompt's rows to App. B's longer prompt). The eval's own choices
-(the untrained model, the manifests' seeds and reuse) are in csd_eval.py's docstring.
+Choices where the paper is silent (the teacher's are in xsvla/teacher.py): the teacher labels only the frames CSD
+uses (training frames at the stride, every held-out frame); the training prompt is "The robot needs to
+<instruction>. " + the paper's localisation prompt, after the image, in the model's chat template; the label tokens
+are " " + label with no end token (which is why the paper's student copies prompt text after its label); a flipped
+frame also swaps the words left/right in its instruction ("the cube left of the plate" would otherwise name
+another cube); `--image_only` asks "What does this image show?" and trains on the fixed answer "robot
+manipulation" (App. ablation: same images, no instruction, no position); for `--vlm tiny` the tokenizer also
+learns the prompts and the dataset's instructions (backbone.load_vlm's extra_corpus; the checkpoint carries it);
+each batch runs as two forward passes, its rows grouped by length (`length_groups`: the same loss and gradient,
+without padding the training prompt's rows to App. B's longer prompt).
 
-    python csd.py                                   # oracle labels -> tiny student -> csd.ckpt/ (+ eval)
-    python csd.py --eval csd.ckpt                   # App. B diagnostics -> runs/csd_eval/
+    python csd.py                                   # oracle labels -> tiny student -> csd.ckpt/
+    python csd.py --smoke                           # a few steps, seconds
     python csd.py --preset tiny_1h                  # the longer CPU budget (about 50 CPU-minutes)
+    python -m analysis.csd_eval --ckpt csd.ckpt     # App. B diagnostics -> runs/csd_eval/
     python csd.py --dataset HuggingFaceVLA/libero --max_episodes 100 --teacher Qwen/Qwen3-VL-4B-Instruct \\
         --vlm HuggingFaceTB/SmolVLM2-256M-Video-Instruct  # paper scale
     torchrun --nproc_per_node 8 csd.py --vlm HuggingFaceTB/SmolVLM2-256M-Video-Instruct ...
@@ -73,8 +69,10 @@ from tqdm import tqdm
 from xsvla import augment
 from xsvla import backbone
 import data
+from xsvla import lerobot
+from sim import record
 from xsvla import runtime
-from model import count_params, flag_bool, use_bf16
+from model import count_params
 from xsvla.teacher import LABELS, LabelStore, flip_label, label_frames, make_teacher
 
 TRAIN_PROMPT = ("Identify the physical object that the instruction asks the robot to manipulate. "
@@ -99,52 +97,47 @@ def parse_label(text: str) -> str | None:
 class CSDConfig:
     preset: str = "auto"  # auto (tiny for --vlm tiny, else paper) | tiny | tiny_1h | paper
     vlm: str = "tiny"  # student: "tiny" (or tiny64 ..., backbone.TINY_GEOMETRIES) or a SmolVLM hub id / folder
-    dataset: str = data.DEFAULT_DATASET  # LeRobot dataset folder or hub id (the default is recorded if missing)
-    image_key: str = data.LIBERO_IMAGE_KEYS[0]  # the camera the teacher and student see (agentview)
+    dataset: str = record.DEFAULT_DATASET  # LeRobot dataset folder or hub id (the default is recorded if missing)
+    image_key: str = lerobot.LIBERO_IMAGE_KEYS[0]  # the camera the teacher and student see (agentview)
     teacher: str = "oracle"  # oracle | a Qwen3-VL hub id or folder
     teacher_noise: float = 0.0  # oracle only: fraction of labels replaced by a wrong one
     teacher_batch: int = 8  # teacher generation batch
     labels: str = ""  # label store path ("" = <dataset>/annotations/<teacher>.parquet)
-    min_confidence: float = 0.5  # accept an annotation iff c >= this (paper 0.5)
+    min_confidence: float = 0.5  # accept an annotation iff c >= this (App. A.1: 0.5)
     max_episodes: int = 0  # use the first N episodes (0 = all; the paper labels 100 LIBERO episodes)
-    holdout_frac: float = 0.2  # last 20 % of the episodes held out (paper: 0-79 / 80-99)
-    frame_stride: int = 5  # every 5th frame of the training episodes
-    weight_cap: float = 10.0  # cap of the sqrt inverse-frequency weight
-    flip_prob: float = 0.5  # horizontal flip with label swap
-    jitter: bool = True  # photometric jitter (brightness, contrast, saturation, hue, sharpness)
+    holdout_frac: float = 0.2  # last 20 % of the episodes held out (App. A.1: 0-79 / 80-99)
+    frame_stride: int = 5  # every 5th frame of the training episodes (App. A.1)
+    weight_cap: float = 10.0  # cap of the sqrt inverse-frequency weight (App. A.1: 10)
+    flip_prob: float = 0.5  # horizontal flip with label swap (App. A.1: 0.5)
+    jitter: bool = True  # photometric jitter: brightness, contrast, saturation, hue, sharpness (App. A.1)
     image_only: bool = False  # the "image-only pretrain" ablation (no instruction, no position labels)
-    eval_prompt_frac: float = 0.0  # share of training samples that get App. B's eval prompt instead (paper 0)
-    label_smoothing: float = 0.1  # on the label-token cross-entropy
-    lr: float = 1e-4  # AdamW learning rate
-    weight_decay: float = 1e-2  # AdamW weight decay
-    batch_size: int = 4  # per process
-    grad_clip: float = 10.0  # max grad norm
-    steps: int = 10_000  # optimisation steps
-    warmup_steps: int = 0  # linear warmup
-    schedule: str = "constant"  # constant | cosine (to 10 % of lr) after warmup
-    freeze_vision: bool = True  # freeze the vision encoder (paper); the tiny presets train it
+    eval_prompt_frac: float = 0.0  # share of training samples on App. B's eval prompt instead (paper 0; tiny 0.5)
+    label_smoothing: float = 0.1  # on the label-token cross-entropy (App. A.1)
+    lr: float = 1e-4  # AdamW learning rate (App. A.1; tiny 3e-4)
+    weight_decay: float = 1e-2  # AdamW weight decay (App. A.1)
+    batch_size: int = 4  # per process (App. A.1; tiny 16)
+    grad_clip: float = 10.0  # max grad norm (App. A.1)
+    steps: int = 10_000  # optimisation steps (App. A.1; tiny 3,000)
+    warmup_steps: int = 0  # linear warmup (paper none; tiny 100)
+    schedule: str = "constant"  # constant (paper) | cosine (to 10 % of lr at the last step; tiny) after warmup
+    freeze_vision: bool = True  # freeze the vision encoder (App. A.1); the tiny presets train it
     image_size: int = 0  # student image size (0 = the model's own)
-    save_every: int = 2000  # checkpoint interval (steps)
+    save_every: int = 2000  # checkpoint interval in steps (App. A.1)
     log_every: int = 25  # metrics.jsonl interval (steps)
     eval_every: int = 2000  # learning curve: held-out / training accuracy every N steps and at the last (0 = off)
     eval_every_frames: int = 200  # learning curve: frames per sample (held-out and training; tiny presets 128)
     out: str = "csd.ckpt"  # output checkpoint folder (Hugging Face layout)
     resume: bool = False  # continue from --out's training state
-    smoke: float = 0.0  # > 0: stop training after this many seconds (and save)
+    stop_after: int = 0  # stop (and save) once this step is reached, as if interrupted; 0 = run to `steps`
+    smoke: bool = False  # a few steps with tiny batches (seconds), then save: for tests and quick checks
     seed: int = 0  # sampling, augmentation and init seed
     device: str = "auto"  # auto | cpu | cuda
-    dtype: str = "auto"  # auto | fp32 | bf16 (training autocast); auto = bf16 on cuda and for paper on CPU (model.use_bf16)
-    eval: str = ""  # evaluate this checkpoint instead of training
-    eval_after: bool = True  # run the natural-manifest diagnostics after training
-    eval_out: str = "runs/csd_eval"  # diagnostics folder (manifests are saved here and reused)
-    eval_prompt: str = "paper"  # paper (App. B eval prompt) | train (the training prompt)
-    eval_batch: int = 8  # generation batch (paper 8)
-    eval_max_new_tokens: int = 16  # greedy new tokens (paper 16)
-    natural_size: int = 500  # natural manifest size (paper 500)
-    natural_seed: int = 42  # natural manifest seed (paper 42)
-    balanced_per_class: int = 100  # balanced manifest frames per class (paper 100)
-    balanced_seed: int = 43  # balanced manifest seed (paper 43)
-    compare: str = ""  # eval: the model B of the paired comparison ("" = the untrained --vlm)
+    dtype: str = "auto"  # auto | fp32 | bf16 (training autocast); auto = bf16 on cuda and for paper on CPU (runtime.use_bf16)
+    eval_prompt: str = "paper"  # learning curve: paper (App. B eval prompt) | train (the training prompt)
+    eval_batch: int = 8  # generation batch (App. B: 8)
+    eval_max_new_tokens: int = 16  # greedy new tokens (App. B: 16)
+    natural_size: int = 500  # natural manifest size (App. B: 500)
+    natural_seed: int = 42  # natural manifest seed (App. B: 42)
 
     def __post_init__(self):
         if self.preset not in PRESETS and self.preset != "auto":
@@ -165,10 +158,8 @@ class CSDConfig:
             raise ValueError(f"--eval_every must be >= 0 (0 = no learning curve), got {self.eval_every}")
 
 
-PAPER_FIXED = {"lr", "weight_decay", "batch_size", "grad_clip", "steps", "save_every", "freeze_vision",
-               "label_smoothing"}  # App. A.1's values; the rest (warmup, schedule, curve) are this code's
-PRESETS = {
-    "paper": {},  # App. A.1 as written
+PRESETS = {  # each lists only what it changes from the fields' defaults (App. A.1)
+    "paper": {},
     "tiny": {"steps": 3000, "batch_size": 16, "lr": 3e-4, "warmup_steps": 100, "schedule": "cosine",
              "freeze_vision": False, "save_every": 1000, "eval_prompt_frac": 0.5, "eval_every": 500,
              "eval_every_frames": 128},
@@ -176,32 +167,21 @@ PRESETS = {
                 "freeze_vision": False, "save_every": 2000, "eval_prompt_frac": 0.5, "eval_every": 500,
                 "eval_every_frames": 128},
 }
+SMOKE = {"steps": 4, "batch_size": 2, "warmup_steps": 0, "save_every": 4, "log_every": 1, "eval_every": 4,
+         "eval_every_frames": 4, "eval_max_new_tokens": 3}  # --smoke: on top of the preset, unless a flag says otherwise
 
 
-def parse_config(argv=None) -> tuple[CSDConfig, dict]:
-    """Flat flags from CSDConfig's fields; the preset fills the fields not given on the command line."""
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for f in dataclasses.fields(CSDConfig):
-        # a bool flag alone means true (`--resume`); `--flag 0` / `--flag false` turns a default-on flag off
-        kw = (dict(type=flag_bool, nargs="?", const=True) if f.type in (bool, "bool") else dict(type=type(f.default)))
-        p.add_argument(f"--{f.name}", default=argparse.SUPPRESS, help=f"(default {f.default!r})", **kw)
-    given = vars(p.parse_args(argv))
+def auto_preset(given: dict) -> str:
     preset = given.get("preset", "auto")
-    if preset == "auto":
-        preset = "tiny" if given.get("vlm", "tiny") in backbone.TINY_GEOMETRIES else "paper"
-    if preset not in PRESETS:
-        raise SystemExit(f"--preset {preset}: expected auto or one of {', '.join(PRESETS)}")
-    changed = {k: v for k, v in PRESETS[preset].items() if k not in given and v != getattr(CSDConfig, k)}
-    if changed and os.environ.get("RANK", "0") == "0":
-        paper, own = CSDConfig(), {k: v for k, v in changed.items() if k not in PAPER_FIXED}
-        print(f"preset {preset}: changes the paper's " + ", ".join(
-            f"{k} {getattr(paper, k)} -> {v}" for k, v in changed.items() if k in PAPER_FIXED)
-            + (" (a random-init vision tower has nothing to preserve: it is trained)" if "freeze_vision" in changed else "")
-            + ("; and its own settings " + ", ".join(f"{k} {v}" for k, v in own.items()) if own else ""))
-    try:
-        return CSDConfig(**{**changed, **given, "preset": preset}), given
-    except ValueError as e:
-        raise SystemExit(str(e)) from None
+    return ("tiny" if given.get("vlm", "tiny") in backbone.TINY_GEOMETRIES else "paper") if preset == "auto" else preset
+
+
+def parse_config(argv=None, cls=None, doc: str = __doc__) -> tuple[CSDConfig, dict]:
+    """CSDConfig (or a subclass: analysis/csd_eval.py's) from flat flags; the preset fills what was not given."""
+    cfg, given = runtime.parse(cls or CSDConfig, argv, PRESETS, doc, preset_of=auto_preset)
+    if cfg.smoke:
+        cfg = dataclasses.replace(cfg, **{k: v for k, v in SMOKE.items() if k not in given})
+    return cfg, given
 
 
 # ----------------------------------------------------------------------------- frames and labels
@@ -349,16 +329,6 @@ def backward_step(net, batch: dict, label_smoothing: float, amp, sync_last_only:
 
 
 # ----------------------------------------------------------------------------- training
-def lr_at(step: int, cfg: CSDConfig) -> float:
-    """Linear warmup to cfg.lr, then constant or cosine to 10 % of it at cfg.steps."""
-    if step < cfg.warmup_steps:
-        return cfg.lr * (step + 1) / cfg.warmup_steps
-    if cfg.schedule == "constant":
-        return cfg.lr
-    t = (step - cfg.warmup_steps) / max(1, cfg.steps - cfg.warmup_steps)
-    return cfg.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(t, 1.0))))
-
-
 def load_student(name: str, image_size: int, seed: int, corpus=()):
     """(vlm, processor) from backbone.load_vlm: "tiny" (seeded random init; its tokenizer also learns `corpus`, the
     prompts and instructions, so they cost fewer tokens), a hub id or a CSD checkpoint (its own tokenizer)."""
@@ -386,23 +356,16 @@ def set_trainable(vlm, freeze_vision: bool) -> tuple[int, int]:
 
 
 def save_checkpoint(vlm, processor, out: Path, cfg: CSDConfig, step: int, optimizer=None, log_path=None):
-    """csd.ckpt/: save_pretrained of the VLM and the processor (Hugging Face layout), csd_config.json,
-    metrics.jsonl and training_state.pt (optimizer + step, for --resume); written to a temporary folder, then renamed over the old one."""
-    out = Path(out)
-    tmp = out.with_name(f"{out.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    vlm.save_pretrained(tmp)
-    processor.save_pretrained(tmp)
-    (tmp / "csd_config.json").write_text(json.dumps({**dataclasses.asdict(cfg), "step": step}, indent=2))
-    if optimizer is not None:
-        torch.save({"step": step, "optimizer": optimizer.state_dict()}, tmp / "training_state.pt")
-    if log_path is not None and Path(log_path).exists():
-        shutil.copy2(log_path, tmp / "metrics.jsonl")
-    old = out.with_name(f"{out.name}.old-{os.getpid()}")
-    if out.exists():
-        out.rename(old)
-    tmp.rename(out)
-    shutil.rmtree(old, ignore_errors=True)
+    """csd.ckpt/, atomically (runtime.atomic_dir): save_pretrained of the VLM and the processor (Hugging Face layout),
+    csd_config.json, metrics.jsonl and training_state.pt (optimizer + step, for --resume)."""
+    with runtime.atomic_dir(out) as tmp:
+        vlm.save_pretrained(tmp)
+        processor.save_pretrained(tmp)
+        (tmp / "csd_config.json").write_text(json.dumps({**dataclasses.asdict(cfg), "step": step}, indent=2))
+        if optimizer is not None:
+            torch.save({"step": step, "optimizer": optimizer.state_dict()}, tmp / "training_state.pt")
+        if log_path is not None and Path(log_path).exists():
+            shutil.copy2(log_path, tmp / "metrics.jsonl")
 
 
 def train_batch(ds, items, weights, processor, cfg: CSDConfig, step: int, rank: int) -> dict:
@@ -467,8 +430,76 @@ def open_log(out: Path, resume: bool, start: int) -> Path:
     return log_path
 
 
+# ----------------------------------------------------------------------------- the learning curve (App. B's scoring)
+def natural_manifest(ds, held: list[tuple[int, str]], cfg: CSDConfig) -> list[dict]:
+    """App. B's natural manifest: natural_size unique held-out frames, uniform, default_rng(natural_seed).
+    Rows: dataset index, episode, frame, label."""
+    rng = np.random.default_rng(cfg.natural_seed)
+    pick = sorted(rng.choice(len(held), min(cfg.natural_size, len(held)), replace=False).tolist())
+    return [manifest_row(ds, *held[j]) for j in pick]
+
+
+def manifest_row(ds, i: int, label: str) -> dict:
+    return {"index": int(i), "episode_index": int(ds.column("episode_index")[i]),
+            "frame_index": int(ds.column("frame_index")[i]), "label": label}
+
+
+@torch.no_grad()
+def predict(vlm, processor, ds, manifest: list[dict], cfg: CSDConfig, device, desc: str) -> list[str]:
+    """Greedy generations (eval_max_new_tokens new tokens, batch eval_batch, no test-time augmentation)."""
+    vlm.eval()
+    tasks, outs = ds.column("task_index"), []
+    mode = "image_only" if cfg.image_only else ("paper" if cfg.eval_prompt == "paper" else "train")
+    for s in tqdm(range(0, len(manifest), cfg.eval_batch), desc=desc, unit="batch", leave=False):
+        rows = manifest[s:s + cfg.eval_batch]
+        images = [ds.image(cfg.image_key, r["index"]) for r in rows]
+        prompts = [student_prompt(ds.tasks[int(tasks[r["index"]])], mode) for r in rows]
+        enc = {k: v.to(device) for k, v in encode(processor, images, prompts, "left").items()}
+        pad = processor.tokenizer.pad_token_id
+        gen = vlm.generate(**enc, max_new_tokens=cfg.eval_max_new_tokens, do_sample=False, pad_token_id=pad)
+        outs += processor.tokenizer.batch_decode(gen[:, enc["input_ids"].shape[1]:], skip_special_tokens=True)
+    return outs
+
+
+def score(refs: list[str], preds: list[str | None]) -> dict:
+    """Micro accuracy, macro over the reference classes present, per-class, prediction counts, confusion."""
+    present = [lab for lab in LABELS if lab in refs]
+    per = {lab: {"n": refs.count(lab), "correct": sum(r == p == lab for r, p in zip(refs, preds))} for lab in present}
+    for v in per.values():
+        v["acc"] = v["correct"] / v["n"]
+    cols = list(LABELS) + ["unparsed"]
+    conf = [[sum(r == a and (p or "unparsed") == b for r, p in zip(refs, preds)) for b in cols] for a in LABELS]
+    correct = sum(r == p for r, p in zip(refs, preds))
+    return {"n": len(refs), "correct": correct, "micro": correct / max(len(refs), 1),
+            "macro": float(np.mean([v["acc"] for v in per.values()])) if per else 0.0, "per_class": per,
+            "pred_dist": dict(Counter(p or "unparsed" for p in preds).most_common()),
+            "confusion": {"rows": list(LABELS), "cols": cols, "counts": conf}}
+
+
+def curve_samples(ds, items: list[tuple[int, str]], held: list[tuple[int, str]], cfg: CSDConfig) -> dict[str, list[dict]]:
+    """The fixed frames of csd.py's learning curve (--eval_every): n = eval_every_frames held-out frames spread
+    evenly over the natural manifest (so each is a frame analysis/csd_eval.py scores; evenly rather than the
+    first n, which lie in the first few held-out episodes), and n training frames drawn once with
+    default_rng(natural_seed), unaugmented. Rows as the manifests' (dataset index, episode, frame, label)."""
+    natural = natural_manifest(ds, held, cfg)
+    n = min(cfg.eval_every_frames, len(natural), len(items))
+    pick = sorted(np.random.default_rng(cfg.natural_seed).choice(len(items), n, replace=False).tolist())
+    train = [manifest_row(ds, *items[j]) for j in pick]
+    return {"heldout": [natural[j * len(natural) // n] for j in range(n)], "train": train}
+
+
+def sample_accuracy(vlm, processor, ds, samples: dict[str, list[dict]], cfg: CSDConfig, device) -> dict:
+    """{"<name>_micro": accuracy} per sample, scored as App. B scores: predict (greedy, cfg's eval prompt),
+    the leading-label parser, score. Leaves vlm in eval mode (the caller restores train mode)."""
+    out = {}
+    for name, man in samples.items():
+        preds = [parse_label(t) for t in predict(vlm, processor, ds, man, cfg, device, f"curve {name}")]
+        out[f"{name}_micro"] = round(score([r["label"] for r in man], preds)["micro"], 4)
+    return out
+
+
 def curve_frames(cfg: CSDConfig, ds, items, held) -> dict[str, list[dict]]:
-    """The learning curve's fixed held-out and training frames (csd_eval.curve_samples); {} when it is off."""
+    """The learning curve's fixed held-out and training frames (curve_samples); {} when it is off."""
     if cfg.eval_every == 0:
         return {}
     if cfg.image_only:  # the student never sees a position label, so its localisation accuracy is 0 by design
@@ -477,7 +508,6 @@ def curve_frames(cfg: CSDConfig, ds, items, held) -> dict[str, list[dict]]:
     if not held:
         print("csd: no accepted labels in the held-out episodes: no learning curve (--eval_every ignored)")
         return {}
-    from analysis.csd_eval import curve_samples  # csd_eval imports this module
     samples = curve_samples(ds, items, held, cfg)
     print(f"csd: learning curve every {cfg.eval_every} steps on {len(samples['heldout'])} held-out + "
           f"{len(samples['train'])} training frames")
@@ -486,8 +516,7 @@ def curve_frames(cfg: CSDConfig, ds, items, held) -> dict[str, list[dict]]:
 
 def curve_point(vlm, processor, ds, samples, cfg: CSDConfig, device, step: int, log_path: Path) -> dict:
     """One point of the learning curve -> metrics.jsonl: held-out and training micro accuracy, scored as App. B
-    scores (csd_eval.sample_accuracy). The RNG is forked (training does not see it) and train mode restored."""
-    from analysis.csd_eval import sample_accuracy
+    scores (sample_accuracy). The RNG is forked (training does not see it) and train mode restored."""
     t0 = time.time()
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         acc = sample_accuracy(vlm, processor, ds, samples, cfg, device)
@@ -512,11 +541,11 @@ def log_step(log_path: Path, step: int, loss, gnorm, lr: float, t0: float, c0: f
 
 def train(cfg: CSDConfig) -> Path:
     rank, world, device = runtime.init_distributed(cfg.device)
-    if cfg.dataset == data.DEFAULT_DATASET and rank == 0:
-        data.ensure_embedded_dataset(cfg.dataset)
+    if cfg.dataset == record.DEFAULT_DATASET and rank == 0:
+        record.ensure_embedded_dataset(cfg.dataset)
     if world > 1:
         torch.distributed.barrier()
-    ds = data.LeRobotDataset(cfg.dataset, required_features=[cfg.image_key])
+    ds = lerobot.LeRobotDataset(cfg.dataset, required_features=[cfg.image_key])
     items, held = labels_on_all_ranks(cfg, ds, device, rank, world)
     out = Path(cfg.out)
     resume = cfg.resume and (out / "training_state.pt").exists()
@@ -527,21 +556,22 @@ def train(cfg: CSDConfig) -> Path:
         vlm, device_ids=[device.index] if device.type == "cuda" else None)
     labels = [lab for _, lab in items]
     weights = torch.as_tensor(sampling_weights(labels), dtype=torch.float64)
-    bf16 = use_bf16(cfg.dtype, device, cfg.preset == "paper")
+    bf16 = runtime.use_bf16(cfg.dtype, device, cfg.preset == "paper")
     if rank == 0:
         print(f"csd: {len(items)} training frames {dict(Counter(labels))}, {len(held)} held-out; "
               f"{world} process(es) on {device}, {'bf16 autocast' if bf16 else 'fp32'}")
     log_path = open_log(out, resume, start) if rank == 0 else None
     curve = curve_frames(cfg, ds, items, held) if rank == 0 else {}
     amp = torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16)
+    stop = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
     t0, c0, step, done = time.time(), time.process_time(), start, start
-    bar = tqdm(range(start, cfg.steps), desc="csd", unit="step", disable=rank > 0, initial=start, total=cfg.steps)
+    bar = tqdm(range(start, stop), desc="csd", unit="step", disable=rank > 0, initial=start, total=stop)
     postfix = {}
     with runtime.sigterm_as_interrupt():  # a scheduler's preemption saves like Ctrl-C
         try:
             for step in bar:
                 for grp in opt.param_groups:
-                    grp["lr"] = lr_at(step, cfg)
+                    grp["lr"] = runtime.lr_at(step, cfg.lr, 0.1 * cfg.lr, cfg.warmup_steps, cfg.steps, cfg.schedule)
                 batch = {k: v.to(device) for k, v in train_batch(ds, items, weights, processor, cfg, step, rank).items()}
                 torch.manual_seed(cfg.seed + step)  # dropout, if the student has any
                 opt.zero_grad(set_to_none=True)
@@ -549,21 +579,17 @@ def train(cfg: CSDConfig) -> Path:
                 gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
                 opt.step()
                 done = step + 1
-                if rank == 0 and (done % cfg.log_every == 0 or done == cfg.steps):
+                if rank == 0 and (done % cfg.log_every == 0 or done == stop):
                     rec = log_step(log_path, done, loss, gnorm, opt.param_groups[0]["lr"], t0, c0)
                     postfix.update(loss=f"{rec['loss']:.4f}", gnorm=f"{rec['grad_norm']:.2f}", lr=f"{rec['lr']:.1e}")
                     bar.set_postfix(postfix)
-                smoke_over = cfg.smoke > 0 and time.time() - t0 > cfg.smoke
-                if curve and (done % cfg.eval_every == 0 or done == cfg.steps or smoke_over):
+                if curve and (done % cfg.eval_every == 0 or done == stop):
                     point = curve_point(vlm, processor, ds, curve, cfg, device, done, log_path)
                     postfix.update(heldout=f"{100 * point['heldout_micro']:.0f}%",
                                    train_acc=f"{100 * point['train_micro']:.0f}%")
                     bar.set_postfix(postfix)
-                if rank == 0 and (done % cfg.save_every == 0 or done == cfg.steps or smoke_over):
+                if rank == 0 and (done % cfg.save_every == 0 or done == stop):
                     save_checkpoint(vlm, processor, out, cfg, done, opt, log_path)
-                if smoke_over:
-                    print(f"--smoke {cfg.smoke:g}: stopped after {done} steps")
-                    break
         except KeyboardInterrupt:  # Ctrl-C / SIGTERM: keep every finished step, then stop
             if rank == 0 and done > start:
                 save_checkpoint(vlm, processor, out, cfg, done, opt, log_path)
@@ -576,16 +602,10 @@ def train(cfg: CSDConfig) -> Path:
 
 
 def main(argv=None):
-    cfg, given = parse_config(argv)
+    cfg, _ = parse_config(argv)
     try:
-        if cfg.eval:
-            from analysis.csd_eval import evaluate  # App. B lives in csd_eval.py, which imports this module
-            return evaluate(cfg, given)
-        out = train(cfg)
-        if cfg.eval_after and int(os.environ.get("RANK", "0")) == 0:
-            from analysis.csd_eval import evaluate
-            return evaluate(dataclasses.replace(cfg, eval=str(out)), given)
-    except data.DatasetError as e:  # one line naming the file and the feature, not a traceback
+        return train(cfg)
+    except lerobot.DatasetError as e:  # one line naming the file and the feature, not a traceback
         raise SystemExit(f"csd.py: {e}") from None
 
 

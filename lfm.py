@@ -32,9 +32,9 @@ Choices where the paper is silent (named, with their source):
   the posterior-z one by +149 % at 1e-4 and +56 % at 1e-3 after 800 steps (the decoder leans
   on z), by <= 0.4 % at 3e-3 (KL 0.09-0.26 nats) and at 1e-2 (KL 0.01: collapsed).
 - bf16 autocast: on CUDA, and on CPU for the paper geometry where the CPU has AMX or AVX-512
-  BF16 (model.cpu_bf16_matmul); the tiny preset measured about 2x slower in bf16 than fp32 on
+  BF16 (runtime.cpu_bf16_matmul); the tiny preset measured about 2x slower in bf16 than fp32 on
   the project's Intel CPU, so it trains in fp32 there (--dtype to force;
-  the rule is model.use_bf16, which csd.py shares).
+  the rule is runtime.use_bf16, which csd.py shares).
 - the tiny preset keeps the paper's ratio of KL warmup to training length (10k / 160k = 1/16)
   and says so at start.
 - held-out diagnostics use the last `holdout_frac` of the episodes (data.split_episodes); the
@@ -53,7 +53,6 @@ Choices where the paper is silent (named, with their source):
 - no image augmentation by default (SmolVLA's; the paper names none for stage 2). `--random_shift N`
   moves each training image by up to N px (augment.random_shift, DrQ's), a study flag.
 """
-import argparse
 import contextlib
 import dataclasses
 import json
@@ -62,7 +61,6 @@ import os
 import shutil
 import sys
 import time
-import typing
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -73,6 +71,8 @@ from tqdm import tqdm
 
 from xsvla import augment
 import data
+from xsvla import lerobot
+from sim import record
 from xsvla import runtime
 import model
 
@@ -99,10 +99,10 @@ class TrainConfig:
     preset: str = "tiny"  # model and training preset: tiny | paper
     init: str = "none"  # stage-1 checkpoint folder (csd.ckpt/) whose backbone initialises the VLM, or "none"
     no_latent: bool = False  # "w/o LFM": no CVAE, no z token (standard SmolVLA flow matching)
-    dataset: str = data.DEFAULT_DATASET  # LeRobot dataset folder or hub id; the embedded one is recorded if missing
-    image_keys: str = ",".join(data.LIBERO_IMAGE_KEYS)  # comma-separated camera features, in model order
-    state_key: str = data.STATE_KEY  # proprioceptive state feature
-    action_key: str = data.ACTION_KEY  # action feature
+    dataset: str = record.DEFAULT_DATASET  # LeRobot dataset folder or hub id; the embedded one is recorded if missing
+    image_keys: str = ",".join(lerobot.LIBERO_IMAGE_KEYS)  # comma-separated camera features, in model order
+    state_key: str = lerobot.STATE_KEY  # proprioceptive state feature
+    action_key: str = lerobot.ACTION_KEY  # action feature
     holdout_frac: float = 0.1  # last fraction of episodes held out for the z = 0 diagnostic (0: none)
     out: str = "lfm.ckpt"  # checkpoint folder (written atomically)
     metrics: str = ""  # metrics.jsonl path; "" = <out>.metrics.jsonl beside out (as csd.py), copied into each checkpoint
@@ -161,49 +161,14 @@ class TrainConfig:
 MODEL_FLAGS_SKIP = {"use_latent", "state_dim", "action_dim", "num_cameras"}  # set from --no_latent and the dataset
 
 
-def _flag_type(hint):
-    """int | None -> int; bool -> a true/false parser; a type argparse cannot take (tuples...) -> None."""
-    args = [a for a in typing.get_args(hint) if a is not type(None)]
-    base = args[0] if len(args) == 1 else hint
-    if base is bool:
-        return model.flag_bool
-    return base if base in (int, float, str) else None
-
-
 def parse_args(argv=None) -> tuple[TrainConfig, dict]:
-    """Flat flags from TrainConfig and from model.XSVLAConfig (model flags default to the preset)."""
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f, hint in ((f, typing.get_type_hints(TrainConfig)[f.name]) for f in fields(TrainConfig)):
-        if hint is bool:
-            p.add_argument(f"--{f.name}", nargs="?", const=True, default=f.default, type=_flag_type(bool))
-        else:
-            p.add_argument(f"--{f.name}", type=_flag_type(hint), default=f.default)
-    train_names = {f.name for f in fields(TrainConfig)}
-    mhints = typing.get_type_hints(model.XSVLAConfig)
-    model_names = []
-    for f in fields(model.XSVLAConfig):
-        typ = _flag_type(mhints[f.name])
-        if f.name in train_names or f.name in MODEL_FLAGS_SKIP or typ is None:
-            continue
-        p.add_argument(f"--{f.name}", type=typ, default=None, help="model (default: the preset's value)")
-        model_names.append(f.name)
-    args = vars(p.parse_args(argv))
-    try:
-        cfg = TrainConfig(**{k: args[k] for k in train_names})
-    except ValueError as e:
-        raise SystemExit(f"lfm.py: {e}") from None
-    return cfg, {k: args[k] for k in model_names if args[k] is not None}
+    """Flat flags from TrainConfig and from model.XSVLAConfig (model flags default to the preset's values)."""
+    cfg, given = runtime.parse(TrainConfig, argv, doc=__doc__, also=model.XSVLAConfig, also_skip=MODEL_FLAGS_SKIP)
+    train = {f.name for f in fields(TrainConfig)}
+    return cfg, {k: v for k, v in given.items() if k not in train}
 
 
 # ----------------------------------------------------------------------------- schedules (pure)
-def lr_at(step: int, lr: float, min_lr: float, warmup_steps: int, total_steps: int) -> float:
-    """Learning rate for the update with 0-based index `step`: linear warmup to lr, cosine to min_lr at the end."""
-    if step < warmup_steps:
-        return lr * (step + 1) / warmup_steps
-    progress = min(1.0, (step - warmup_steps) / max(1, total_steps - 1 - warmup_steps))
-    return min_lr + 0.5 * (lr - min_lr) * (1.0 + math.cos(math.pi * progress))
-
-
 def kl_weight_at(step: int, kl_weight: float, warmup_steps: int) -> float:
     """lambda_KL for the update with 0-based index `step`: 0 at step 0, linear to kl_weight at warmup_steps."""
     if warmup_steps <= 0:
@@ -212,17 +177,17 @@ def kl_weight_at(step: int, kl_weight: float, warmup_steps: int) -> float:
 
 
 # ----------------------------------------------------------------------------- data
-def open_dataset(cfg: TrainConfig, image_keys: list[str], rank: int) -> data.LeRobotDataset:
+def open_dataset(cfg: TrainConfig, image_keys: list[str], rank: int) -> lerobot.LeRobotDataset:
     """The training dataset, validated for the features the policy needs before anything trains."""
-    if cfg.dataset == data.DEFAULT_DATASET:
+    if cfg.dataset == record.DEFAULT_DATASET:
         if rank == 0:
-            data.ensure_embedded_dataset(cfg.dataset)
+            record.ensure_embedded_dataset(cfg.dataset)
         if dist.is_initialized():
             dist.barrier()
     needed = [*image_keys, cfg.state_key, cfg.action_key]
     try:
-        ds = data.LeRobotDataset(cfg.dataset)
-    except (data.DatasetError, ValueError) as e:
+        ds = lerobot.LeRobotDataset(cfg.dataset)
+    except (lerobot.DatasetError, ValueError) as e:
         raise SystemExit(f"lfm.py: {e}") from None
     missing = [k for k in needed if k not in ds.features]
     if missing:
@@ -289,18 +254,12 @@ def build_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], s
 
 
 def save_checkpoint(out: Path, policy, optimizer, step: int, train_config: dict, metrics_path: Path):
-    """Write out/ atomically: a complete temporary folder, then renamed over the old one."""
-    tmp, old = out.with_name(f".{out.name}.tmp"), out.with_name(f".{out.name}.old")
-    shutil.rmtree(tmp, ignore_errors=True)
-    policy.save_pretrained(str(tmp), stats=policy.stats, train_config={**train_config, "step": step})
-    torch.save({"step": step, "optimizer": optimizer.state_dict()}, tmp / TRAIN_STATE)
-    if metrics_path.exists():
-        shutil.copyfile(metrics_path, tmp / "metrics.jsonl")
-    shutil.rmtree(old, ignore_errors=True)
-    if out.exists():
-        out.rename(old)
-    tmp.rename(out)
-    shutil.rmtree(old, ignore_errors=True)
+    """out/ atomically (runtime.atomic_dir): the policy (XSVLA.save_pretrained), the optimizer and step, the metrics."""
+    with runtime.atomic_dir(out) as tmp:
+        policy.save_pretrained(tmp, stats=policy.stats, train_config={**train_config, "step": step})
+        torch.save({"step": step, "optimizer": optimizer.state_dict()}, tmp / TRAIN_STATE)
+        if metrics_path.exists():
+            shutil.copyfile(metrics_path, tmp / "metrics.jsonl")
 
 
 def load_checkpoint(out: Path, device):
@@ -327,7 +286,7 @@ def param_counts(policy) -> str:
 
 # ----------------------------------------------------------------------------- the z = 0 diagnostic
 @torch.no_grad()
-def evaluate(policy, batches, n_batches: int, seed: int, autocast) -> dict:
+def z_diagnostic(policy, batches, n_batches: int, seed: int, autocast) -> dict:
     """Held-out flow loss with the posterior z, with z = 0 and with z ~ N(0, I) (paired: the same tau and eps), and
     the action error of sample_actions (z = 0, as deployed), in normalised units. z0_gap is z = 0 against the
     posterior; zprior_gap is a prior sample against the posterior (no information about the chunk, but the norm
@@ -401,7 +360,7 @@ class Trainer:
     def train_step(self, items) -> dict:
         cfg, step = self.cfg, self.step
         batch = to_device(items, self.policy, self.device)
-        lr = lr_at(step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.steps)
+        lr = runtime.lr_at(step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.steps)
         klw = kl_weight_at(step, cfg.kl_weight, cfg.kl_warmup_steps)
         for g in self.opt.param_groups:
             g["lr"] = lr
@@ -434,11 +393,11 @@ class Trainer:
         self.last_saved = self.step
 
     def held_out_eval(self) -> dict:
-        """evaluate() on the fixed diagnostic frames (eval_batches_for), as the model is now."""
+        """z_diagnostic() on the fixed diagnostic frames (eval_batches_for), as the model is now."""
         held_ds, index_lists = self.eval_set
         batches = (to_device(torch.utils.data.default_collate([held_ds[i] for i in idx]), self.policy, self.device)
                    for idx in index_lists)
-        return evaluate(self.policy, batches, len(index_lists), seed=12345, autocast=self.autocast)
+        return z_diagnostic(self.policy, batches, len(index_lists), seed=12345, autocast=self.autocast)
 
     def run_eval(self, fh, bar):
         if self.rank != 0 or not self.eval_set[1]:
@@ -541,7 +500,7 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device) -> T
     optimizer = make_optimizer(policy, cfg)
     if state is not None:
         optimizer.load_state_dict(state["optimizer"])
-    bf16 = model.use_bf16(cfg.dtype, device, cfg.preset == "paper")
+    bf16 = runtime.use_bf16(cfg.dtype, device, cfg.preset == "paper")
     say(f"dataset {ds.root}: {ds.num_episodes} episodes, {len(ds)} frames; train {len(train_eps)} episodes "
         f"({len(train_ds)} frames), held out {len(held_eps)} episodes ({len(held_ds) if held_eps else 0} frames)")
     say(f"policy: {param_counts(policy)}; use_latent={mcfg.use_latent}; chunk {mcfg.chunk_size}; "
@@ -555,7 +514,7 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device) -> T
 
 
 def diagnose(cfg: TrainConfig, overrides: dict) -> dict:
-    """`--diagnose`: the z diagnostic of evaluate() for an existing checkpoint, on the run's held-out frames."""
+    """`--diagnose`: z_diagnostic() for an existing checkpoint, on the run's held-out frames."""
     if not (Path(cfg.out) / TRAIN_STATE).is_file():
         raise SystemExit(f"--diagnose: {cfg.out} is not an lfm.py checkpoint (no {TRAIN_STATE}); pass it with --out")
     trainer = setup(cfg, overrides, 0, 1, runtime.resolve_device(cfg.device))
@@ -566,11 +525,16 @@ def diagnose(cfg: TrainConfig, overrides: dict) -> dict:
 
 
 def main(argv=None):
-    cfg, overrides = parse_args(argv)
+    given, overrides = parse_args(argv)
     try:
-        cfg = cfg.resolved()
+        cfg = given.resolved()
     except ValueError as e:
         raise SystemExit(f"lfm.py: {e}") from None
+    filled = {k: v for k, v in dataclasses.asdict(cfg).items() if getattr(given, k) is None}
+    if filled and int(os.environ.get("RANK", "0")) == 0:
+        source = "preset " + cfg.preset + (f", budget {cfg.budget}" if cfg.budget != "default" else "") + \
+                 (", --smoke" if cfg.smoke else "")
+        print(f"{source}: " + ", ".join(f"{k} {v}" for k, v in filled.items()))
     if cfg.diagnose:
         return diagnose(dataclasses.replace(cfg, resume=True), overrides)
     rank, world, device = runtime.init_distributed(cfg.device, cfg.threads, cfg.num_workers)

@@ -138,36 +138,7 @@ class XSVLAConfig:
         return cls(**d)
 
 
-# ----------------------------------------------------------------------------------------------- flags and precision
-def flag_bool(s: str) -> bool:
-    """The one true/false parser for every script's bool flags (with nargs="?", const=True a bare flag is true)."""
-    if s.lower() in ("1", "true", "yes", "y"):
-        return True
-    if s.lower() in ("0", "false", "no", "n"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
-
-
-def cpu_bf16_matmul() -> bool:
-    """Whether this CPU multiplies bf16 in hardware (AMX tiles or AVX-512 BF16); without either, oneDNN converts."""
-    probes = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")  # torch.cpu's own checks (private, hence getattr)
-    return any(getattr(torch.cpu, name, lambda: False)() for name in probes)
-
-
-def use_bf16(dtype: str, device: torch.device, paper_scale: bool) -> bool:
-    """--dtype auto | fp32 | bf16 (autocast) for lfm.py and csd.py. auto: bf16 on CUDA where supported, and on CPU
-    for the paper geometry where the CPU has bf16 matmuls (AMX: about 3.5x fp32 there, bench.py); fp32 for the tiny
-    models on CPU, where bf16 measured about 2x slower for lfm.py's policy and 17 % faster for the tiny64w CSD
-    student at the same accuracy (README, "Measured figures"), kept fp32 there so the recorded CSD figures stay
-    comparable."""
-    if dtype != "auto":
-        return dtype == "bf16"
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    return paper_scale and cpu_bf16_matmul()
-
-
-# ----------------------------------------------------------------------------------------------- backbone
+# ----------------------------------------------------------------------------------------------- helpers
 def count_params(module: nn.Module) -> tuple[int, int]:
     """(trainable, frozen) parameter counts."""
     train = sum(p.numel() for p in module.parameters() if p.requires_grad)

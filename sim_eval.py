@@ -81,6 +81,8 @@ import torch
 from tqdm import tqdm
 
 import data
+import model
+from xsvla import lerobot
 from sim import expert
 from xsvla import runtime
 from sim import tabletop
@@ -191,19 +193,18 @@ class ExpertPolicy(BlindPolicy):
 
 def load_checkpoint(path: str, device: str):
     """XSVLA.from_pretrained with the checks that turn a wrong checkpoint into one clear message."""
-    import model as xsvla
     if not (Path(path) / "config.json").is_file():
         raise SystemExit(f"--ckpt {path}: no checkpoint there (expected a folder with config.json written by "
                          f"`python lfm.py`); train one or pass --policy expert|random")
     try:
-        policy = xsvla.XSVLA.from_pretrained(path, device=device)
+        policy = model.XSVLA.from_pretrained(path, device=device)
     except Exception as e:
         raise SystemExit(f"--ckpt {path}: cannot load as an XS-VLA checkpoint ({type(e).__name__}: {e})")
     want = {"state_dim": 8, "action_dim": 7, "num_cameras": 2}
     bad = {k: getattr(policy.cfg, k) for k, v in want.items() if getattr(policy.cfg, k) != v}
     if bad:
         raise SystemExit(f"--ckpt {path}: incompatible with the simulators ({bad}; expected {want})")
-    missing = [k for k in (data.STATE_KEY, data.ACTION_KEY) if k not in (policy.stats or {})]
+    missing = [k for k in (lerobot.STATE_KEY, lerobot.ACTION_KEY) if k not in (policy.stats or {})]
     if missing:
         raise SystemExit(f"--ckpt {path}: no normalisation stats for {missing} in the checkpoint")
     return policy
@@ -238,7 +239,7 @@ class ModelPolicy:
         S = self.cfg.image_size
         imgs = np.stack([data.resize_image(obs[k], S) for k in ("agentview_image", "wrist_image")])  # (2, S, S, 3)
         images = torch.from_numpy(imgs).permute(0, 3, 1, 2).float().div(255.0)[None]  # (1, n_cam, 3, S, S)
-        state = self.norm.normalize(data.STATE_KEY, torch.from_numpy(np.asarray(obs["state"], np.float32)))  # (8,)
+        state = self.norm.normalize(lerobot.STATE_KEY, torch.from_numpy(np.asarray(obs["state"], np.float32)))  # (8,)
         return {"images": images.to(self.device), "state": state[None].to(self.device),  # (1, state_dim)
                 "lang_tokens": self.lang[0], "lang_mask": self.lang[1]}
 
@@ -249,7 +250,7 @@ class ModelPolicy:
                 if self.latent == "prior" else None  # None: the paper's z = 0
             chunk = self.policy.sample_actions(self.batch(obs), noise=noise.to(self.device),
                                                num_steps=self.num_steps, z=z)  # (1, chunk, action_dim)
-            chunk = self.norm.unnormalize(data.ACTION_KEY, chunk[0].float().cpu()).clamp(-1.0, 1.0)
+            chunk = self.norm.unnormalize(lerobot.ACTION_KEY, chunk[0].float().cpu()).clamp(-1.0, 1.0)
             if self.binary_gripper:  # a command between -1 and 1 half-opens the fingers; its sign decides instead
                 chunk[:, -1] = torch.where(chunk[:, -1] > 0, 1.0, -1.0)
             self.queue.extend(chunk[: self.n_action_steps].numpy())
@@ -289,7 +290,7 @@ class FaultyEnv:
 def demo_seeds(path: str, episodes_per_task: int) -> dict:
     """{(suite, task_id): [layout seed of each of its first episodes_per_task recordings]} from a tabletop dataset."""
     try:
-        meta = data.LeRobotDataset(path).episodes
+        meta = lerobot.LeRobotDataset(path).episodes
     except Exception as e:
         raise SystemExit(f"--demo_layouts {path}: cannot read a LeRobot dataset there ({type(e).__name__}: {e})")
     if not meta or "seed" not in meta[0]:
@@ -574,15 +575,7 @@ def main(argv: list[str] | None = None) -> dict | None:
 
 
 def parse_args(argv: list[str] | None = None) -> EvalConfig:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    comments = re.findall(r"^    (\w+): [^#\n]*#\s*(.*)$", inspect.getsource(EvalConfig), re.M)  # (field, comment)
-    helps = {name: text.replace("%", "%%") for name, text in comments}
-    for f in dataclasses.fields(EvalConfig):
-        if f.type in ("bool", bool):
-            p.add_argument(f"--{f.name}", action="store_true", help=helps.get(f.name))
-        else:
-            p.add_argument(f"--{f.name}", type=type(f.default), default=f.default, help=helps.get(f.name))
-    return EvalConfig(**vars(p.parse_args(argv)))
+    return runtime.parse(EvalConfig, argv, doc=__doc__)[0]
 
 
 if __name__ == "__main__":

@@ -23,10 +23,12 @@ from contextlib import nullcontext
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+import numpy as np
 import torch
 
-from xsvla import backbone
+import csd
 import model as M
+from xsvla import backbone, runtime
 
 
 @dataclass
@@ -43,11 +45,7 @@ class BenchConfig:
 
 
 def parse_args(argv=None) -> BenchConfig:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in fields(BenchConfig):
-        kw = dict(type=M.flag_bool, nargs="?", const=True) if f.type in (bool, "bool") else dict(type=type(f.default))
-        parser.add_argument(f"--{f.name}", default=f.default, **kw)
-    return BenchConfig(**vars(parser.parse_args(argv)))
+    return runtime.parse(BenchConfig, argv, doc=__doc__)[0]
 
 
 def make_batch(policy, B: int, device):
@@ -82,7 +80,7 @@ def cpu_name() -> str:
     cpuinfo = Path("/proc/cpuinfo")
     models = re.findall(r"^model name\s*:\s*(.+)$", cpuinfo.read_text(), re.M) if cpuinfo.is_file() else []
     model = models[0].strip() if models else platform.processor() or "unknown"
-    bf16 = "yes" if M.cpu_bf16_matmul() else "no"
+    bf16 = "yes" if runtime.cpu_bf16_matmul() else "no"
     return f"cpu ({model}; {torch.backends.cpu.get_cpu_capability()}; bf16 matmul {bf16})"
 
 
@@ -105,9 +103,6 @@ def csd_step_s(name: str, batch: int, repeats: int, device) -> tuple[dict, int]:
     """Stage 1's train step, as csd.py runs it, per precision: a student of the named tiny geometry (its tokenizer
     taught the prompts, as csd.py's is), a batch of random camera images, half with the training prompt and half
     with App. B's (the tiny presets' eval_prompt_frac 0.5), and a label; L_CSD, backward, AdamW. -> ({prec: s}, T)."""
-    import numpy as np
-
-    import csd
     if name not in backbone.TINY_GEOMETRIES:
         raise SystemExit(f"--csd {name!r}: expected one of {', '.join(backbone.TINY_GEOMETRIES)} (a paper-size student "
                          "needs its hub processor)")

@@ -1,5 +1,5 @@
-"""CSD diagnostics: a stage-1 checkpoint on held-out episodes, as App. B of the paper ("Evaluation of
-Coarse-Grained Spatial Distillation") scores it.
+"""App. B of the paper ("Evaluation of Coarse-Grained Spatial Distillation"): a stage-1 checkpoint on held-out
+episodes.
 
 Two manifests of held-out frames (natural: 500 frames, default_rng(42); balanced: 100 per class with >= 100
 frames, default_rng(43)), saved to `--eval_out` and reused when they exist there, so every model is scored on
@@ -10,14 +10,14 @@ prediction distribution and confusion against the majority-class baseline and a 
 (the base `--vlm`; tiny: the same seeded random init), or `--compare`'s checkpoint, with a paired comparison
 (results.json keeps B's scores under "untrained" and says which B it was in "compare"); written as
 results.json, results.md (csd_report.run_md: the README's tables beside the paper's), confusion_*.png and
-samples_*.jsonl, and the checkpoint's learning curve as curve.jsonl. csd.py's learning curve (`--eval_every`)
-scores a fixed subset of the natural manifest and as many training frames the same way (curve_samples,
-sample_accuracy); its points are in the checkpoint's metrics.jsonl.
+samples_*.jsonl, and the checkpoint's learning curve (csd.py --eval_every) as curve.jsonl. The scoring itself
+(natural manifest, predict, score) is csd.py's, which its learning curve shares.
 
-The flags are csd.py's (CSDConfig); csd.py's `--eval` runs `evaluate` here:
+The flags are csd.py's (CSDConfig: dataset, teacher, prompts...) plus the ones below; the settings that define the
+student's data (FROM_CHECKPOINT) come from the checkpoint's csd_config.json unless given:
 
-    python csd.py --eval csd.ckpt                   # App. B diagnostics -> runs/csd_eval/
-    python csd.py --eval csd.ckpt --compare other.ckpt --eval_out runs/csd_vs_other
+    python -m analysis.csd_eval --ckpt csd.ckpt                        # -> runs/csd_eval/
+    python -m analysis.csd_eval --ckpt csd.ckpt --compare other.ckpt --eval_out runs/csd_vs_other
 """
 from __future__ import annotations
 
@@ -25,37 +25,41 @@ import dataclasses
 import json
 import math
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-import data
-from xsvla import runtime
-from csd import (LABELS, CSDConfig, encode, load_student, parse_label, prepare_labels,
-                 student_prompt, tiny_corpus)
 from analysis.csd_report import baseline_label, run_md
+from csd import (LABELS, CSDConfig, load_student, manifest_row, natural_manifest, parse_config, parse_label, predict,
+                 prepare_labels, score, tiny_corpus)
+from xsvla import lerobot, runtime
 from xsvla.teacher import quantize
 
 
-def make_manifests(ds, held: list[tuple[int, str]], cfg: CSDConfig) -> dict[str, list[dict]]:
-    """natural: natural_size unique frames, uniform, seed 42; balanced: balanced_per_class of each class with
+@dataclass
+class DiagnosticsConfig(CSDConfig):
+    ckpt: str = "csd.ckpt"  # the stage-1 checkpoint to score
+    eval_out: str = "runs/csd_eval"  # diagnostics folder (manifests are saved here and reused)
+    balanced_per_class: int = 100  # balanced manifest frames per class (App. B: 100)
+    balanced_seed: int = 43  # balanced manifest seed (App. B: 43)
+    compare: str = ""  # model B of the paired comparison ("" = the untrained --vlm)
+
+
+def make_manifests(ds, held: list[tuple[int, str]], cfg) -> dict[str, list[dict]]:
+    """natural: csd.natural_manifest (natural_size frames, seed 42); balanced: balanced_per_class of each class with
     at least that many held-out frames, seed 43. Rows: dataset index, episode, frame, label."""
-    ep, fr = ds.column("episode_index"), ds.column("frame_index")
-    row = lambda i, lab: {"index": int(i), "episode_index": int(ep[i]), "frame_index": int(fr[i]), "label": lab}
-    rng = np.random.default_rng(cfg.natural_seed)
-    pick = sorted(rng.choice(len(held), min(cfg.natural_size, len(held)), replace=False).tolist())
-    natural = [row(*held[j]) for j in pick]
     rng, balanced = np.random.default_rng(cfg.balanced_seed), []
     for lab in LABELS:
         pool = [h for h in held if h[1] == lab]
         if len(pool) >= cfg.balanced_per_class:
-            balanced += [row(*pool[j]) for j in sorted(rng.choice(len(pool), cfg.balanced_per_class, replace=False))]
-    return {"natural": natural, "balanced": balanced}
+            balanced += [manifest_row(ds, *pool[j]) for j in sorted(rng.choice(len(pool), cfg.balanced_per_class, replace=False))]
+    return {"natural": natural_manifest(ds, held, cfg), "balanced": balanced}
 
 
-def load_manifests(ds, held, cfg: CSDConfig, folder: Path) -> dict[str, list[dict]]:
+def load_manifests(ds, held, cfg: DiagnosticsConfig, folder: Path) -> dict[str, list[dict]]:
     """The saved manifests in folder (so every model is scored on the same frames), else new ones, saved."""
     path = folder / "manifests.json"
     if path.exists():
@@ -68,62 +72,6 @@ def load_manifests(ds, held, cfg: CSDConfig, folder: Path) -> dict[str, list[dic
     folder.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps({"dataset": str(ds.root), "num_frames": len(ds), "manifests": man}, indent=1))
     return man
-
-
-@torch.no_grad()
-def predict(vlm, processor, ds, manifest: list[dict], cfg: CSDConfig, device, desc: str) -> list[str]:
-    """Greedy generations (eval_max_new_tokens new tokens, batch eval_batch, no test-time augmentation)."""
-    vlm.eval()
-    tasks, outs = ds.column("task_index"), []
-    mode = "image_only" if cfg.image_only else ("paper" if cfg.eval_prompt == "paper" else "train")
-    for s in tqdm(range(0, len(manifest), cfg.eval_batch), desc=desc, unit="batch", leave=False):
-        rows = manifest[s:s + cfg.eval_batch]
-        images = [ds.image(cfg.image_key, r["index"]) for r in rows]
-        prompts = [student_prompt(ds.tasks[int(tasks[r["index"]])], mode) for r in rows]
-        enc = {k: v.to(device) for k, v in encode(processor, images, prompts, "left").items()}
-        pad = processor.tokenizer.pad_token_id
-        gen = vlm.generate(**enc, max_new_tokens=cfg.eval_max_new_tokens, do_sample=False, pad_token_id=pad)
-        outs += processor.tokenizer.batch_decode(gen[:, enc["input_ids"].shape[1]:], skip_special_tokens=True)
-    return outs
-
-
-def score(refs: list[str], preds: list[str | None]) -> dict:
-    """Micro accuracy, macro over the reference classes present, per-class, prediction counts, confusion."""
-    present = [lab for lab in LABELS if lab in refs]
-    per = {lab: {"n": refs.count(lab), "correct": sum(r == p == lab for r, p in zip(refs, preds))} for lab in present}
-    for v in per.values():
-        v["acc"] = v["correct"] / v["n"]
-    cols = list(LABELS) + ["unparsed"]
-    conf = [[sum(r == a and (p or "unparsed") == b for r, p in zip(refs, preds)) for b in cols] for a in LABELS]
-    correct = sum(r == p for r, p in zip(refs, preds))
-    return {"n": len(refs), "correct": correct, "micro": correct / max(len(refs), 1),
-            "macro": float(np.mean([v["acc"] for v in per.values()])) if per else 0.0, "per_class": per,
-            "pred_dist": dict(Counter(p or "unparsed" for p in preds).most_common()),
-            "confusion": {"rows": list(LABELS), "cols": cols, "counts": conf}}
-
-
-def curve_samples(ds, items: list[tuple[int, str]], held: list[tuple[int, str]], cfg: CSDConfig) -> dict[str, list[dict]]:
-    """The fixed frames of csd.py's learning curve (--eval_every): n = eval_every_frames held-out frames spread
-    evenly over the natural manifest (make_manifests', so each is a frame `evaluate` scores; evenly rather than the
-    first n, which lie in the first few held-out episodes), and n training frames drawn once with
-    default_rng(natural_seed), unaugmented. Rows as the manifests' (dataset index, episode, frame, label)."""
-    natural = make_manifests(ds, held, cfg)["natural"]
-    n = min(cfg.eval_every_frames, len(natural), len(items))
-    ep, fr = ds.column("episode_index"), ds.column("frame_index")
-    pick = sorted(np.random.default_rng(cfg.natural_seed).choice(len(items), n, replace=False).tolist())
-    train = [{"index": items[j][0], "episode_index": int(ep[items[j][0]]), "frame_index": int(fr[items[j][0]]),
-              "label": items[j][1]} for j in pick]
-    return {"heldout": [natural[j * len(natural) // n] for j in range(n)], "train": train}
-
-
-def sample_accuracy(vlm, processor, ds, samples: dict[str, list[dict]], cfg: CSDConfig, device) -> dict:
-    """{"<name>_micro": accuracy} per sample, scored as `evaluate` scores: predict (greedy, cfg's eval prompt),
-    the leading-label parser, score. Leaves vlm in eval mode (the caller restores train mode)."""
-    out = {}
-    for name, man in samples.items():
-        preds = [parse_label(t) for t in predict(vlm, processor, ds, man, cfg, device, f"curve {name}")]
-        out[f"{name}_micro"] = round(score([r["label"] for r in man], preds)["micro"], 4)
-    return out
 
 
 def per_task(refs: list[str], preds: list[str | None], groups: list[tuple[str | None, str]]) -> list[dict]:
@@ -167,7 +115,7 @@ def step_switch(track: list[tuple[int, float, float]]) -> tuple[int, str, str] |
     without a jump. A carried object moves a few units a frame; the target jumps when the first object is placed
     and the earliest unfinished step names the second, so the first jump of more than STEP_JUMP units between
     two consecutive frames is the switch (a teacher's labels skip frames, across which the carried object moves
-    too: evaluate reads the recorded annotation.target_center, every frame)."""
+    too: score_checkpoint reads the recorded annotation.target_center, every frame)."""
     for (f0, x0, y0), (f1, x1, y1) in zip(track, track[1:]):
         if f1 == f0 + 1 and math.hypot(x1 - x0, y1 - y0) > STEP_JUMP:
             return f1, quantize(x0, y0), quantize(x1, y1)
@@ -233,18 +181,18 @@ FROM_CHECKPOINT = ("vlm", "dataset", "image_key", "teacher", "teacher_noise", "l
                    "max_episodes", "holdout_frac", "image_only", "image_size", "seed")
 
 
-def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
+def score_checkpoint(cfg: DiagnosticsConfig, given: dict | None = None) -> dict:
     """App. B on the held-out episodes: checkpoint vs the untrained model (or --compare) vs the majority class."""
-    ckpt = Path(cfg.eval)
+    ckpt = Path(cfg.ckpt)
     if not (ckpt / "config.json").exists():
-        raise SystemExit(f"--eval {ckpt}: not a checkpoint folder (no config.json)")
+        raise SystemExit(f"--ckpt {ckpt}: not a checkpoint folder (no config.json)")
     saved = json.loads((ckpt / "csd_config.json").read_text()) if (ckpt / "csd_config.json").exists() else {}
     cfg = dataclasses.replace(cfg, **{k: saved[k] for k in FROM_CHECKPOINT if k in saved and k not in (given or {})})
     device = runtime.resolve_device(cfg.device)
-    ds = data.LeRobotDataset(cfg.dataset, required_features=[cfg.image_key])
+    ds = lerobot.LeRobotDataset(cfg.dataset, required_features=[cfg.image_key])
     store, _, held = prepare_labels(cfg, ds, device)
     if not held:
-        raise SystemExit(f"--eval: no accepted labels in the held-out episodes of {cfg.dataset}")
+        raise SystemExit(f"--ckpt {ckpt}: no accepted labels in the held-out episodes of {cfg.dataset}")
     folder = Path(cfg.eval_out)
     manifests = load_manifests(ds, held, cfg, folder)
     base = cfg.compare or cfg.vlm
@@ -253,8 +201,8 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
            "teacher": cfg.teacher, "eval_prompt": cfg.eval_prompt, "manifests": {}}
     suite, task_index = {e["episode_index"]: e.get("suite") for e in ds.episodes}, ds.column("task_index")
     switch = {}  # two-step episodes of the manifests: where the target moves to the second object (embedded data:
-    if data.TARGET_CENTER_KEY in ds.features:  # the simulator's target of every frame; a teacher skips some)
-        centers, episode = ds.column(data.TARGET_CENTER_KEY), ds.column("episode_index")
+    if lerobot.TARGET_CENTER_KEY in ds.features:  # the simulator's target of every frame; a teacher skips some)
+        centers, episode = ds.column(lerobot.TARGET_CENTER_KEY), ds.column("episode_index")
         episodes = {x["episode_index"]: x for x in ds.episodes}
         for e in {r["episode_index"] for man in manifests.values() for r in man}:
             if " and then " in " ".join(episodes[e].get("tasks", [])):
@@ -296,3 +244,15 @@ def evaluate(cfg: CSDConfig, given: dict | None = None) -> dict:
     print(f"eval: -> {folder}/results.json, results.md, confusion_*.png, samples_*.jsonl"
           + (", curve.jsonl" if curve else ""))
     return res
+
+
+def main(argv=None) -> dict:
+    cfg, given = parse_config(argv, DiagnosticsConfig, __doc__)
+    try:
+        return score_checkpoint(cfg, given)
+    except lerobot.DatasetError as e:
+        raise SystemExit(f"csd_eval: {e}") from None
+
+
+if __name__ == "__main__":
+    main()

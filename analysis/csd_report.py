@@ -1,8 +1,8 @@
 """App. B's CSD diagnostics in markdown, ours beside the paper's: one renderer for the per-run results.md that
-`csd.py --eval` writes (csd_eval.py) and for the README's CSD section (results.py), plus the markdown primitives
+`python -m analysis.csd_eval` writes (csd_eval.py) and for the README's CSD section (results.py), plus the markdown primitives
 both reports use.
 
-Input: the results.json that csd_eval.evaluate returns and writes (one entry per manifest: the scores of the
+Input: the results.json that csd_eval.score_checkpoint returns and writes (one entry per manifest: the scores of the
 student, the majority baseline and model B, per class, per task, by grid-line distance, by step of two-step
 instructions, the prediction distribution and the paired comparison). The paper's figures (PAPER_CSD) come from
 Qwen3-VL-4B labels on LIBERO: a different teacher and benchmark, shown for reference.
@@ -10,6 +10,8 @@ Qwen3-VL-4B labels on LIBERO: a different teacher and benchmark, shown for refer
 from __future__ import annotations
 
 from pathlib import Path
+
+from sim.tabletop_tasks import SUITES  # the embedded suites in their own order, then any other group as seen
 
 # Paper, App. B: SmolVLM2-256M, CSD step 10,000, Qwen3-VL-4B labels on LIBERO episodes 80-99. (correct, n, micro %,
 # macro %): tab:location-main-results (natural) and tab:balanced-model-comparison (balanced: 5 classes x 100);
@@ -40,7 +42,7 @@ def table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 # ----------------------------------------------------------------------------- App. B tables
 def baseline_label(res: dict) -> str:
-    """Model B's row name: the untrained --vlm, or the checkpoint `csd.py --eval --compare` named (res["compare"])."""
+    """Model B's row name: the untrained --vlm, or the checkpoint `python -m analysis.csd_eval --compare` named (res["compare"])."""
     return f"{'compared' if res.get('compare') else 'untrained'} ({res.get('untrained_model', '?')})"
 
 
@@ -60,7 +62,6 @@ def by_suite_md(per_task: dict, baseline: str) -> list[str]:
         for v in per_task.get(key, []):
             g = groups.setdefault(v.get("suite") or v["task"], {}).setdefault(key, [0, 0])
             g[0], g[1] = g[0] + v["correct"], g[1] + v["n"]
-    from sim.tabletop_tasks import SUITES  # the embedded suites in their own order, then any other group as seen
     order = sorted(groups, key=lambda s: list(SUITES).index(s) if s in SUITES else len(SUITES))
     acc = lambda g: f"{g[0]}/{g[1]} ({100 * g[0] / g[1]:.1f} %)" if g and g[1] else "-"
     rows = [[s, str(groups[s]["model"][1]), acc(groups[s]["model"]), acc(groups[s].get("untrained"))]
@@ -140,7 +141,7 @@ def csd_summary_md(csd: list[tuple[Path, dict]], link) -> list[str]:
 def csd_md(csd: list[tuple[Path, dict]], link, detail=lambda path, res: True) -> list[str]:
     """Every checkpoint's headline row, then the full App. B tables of those `detail` picks (README: fewer)."""
     if not csd:
-        return ["CSD diagnostics: not run (`python csd.py --eval csd.ckpt --eval_out results/csd/default`)", ""]
+        return ["CSD diagnostics: not run (`python -m analysis.csd_eval --ckpt csd.ckpt --eval_out results/csd/default`)", ""]
     out = ["Paper: App. B, Qwen3-VL-4B labels on LIBERO episodes 80-99, SmolVLM2-256M after 10,000 CSD steps.", "",
            *csd_summary_md(csd, link)]
     shown = sum(bool(detail(path, res)) for path, res in csd)
@@ -168,7 +169,7 @@ def readme_detail(csd: list[tuple[Path, dict]]):
 
 
 def run_md(res: dict) -> str:
-    """A checkpoint's own results.md (csd_eval.evaluate): every manifest's tables, ours beside the paper's."""
+    """A checkpoint's own results.md (csd_eval.score_checkpoint): every manifest's tables, ours beside the paper's."""
     lines = [f"# CSD diagnostics: {res['checkpoint']}", ""]
     for name, m in res["manifests"].items():
         lines += [f"## {name}", "", *manifest_md(name, m, baseline_label(res))]

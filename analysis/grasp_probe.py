@@ -34,6 +34,10 @@ from tqdm import tqdm
 
 import data
 import model
+import sim_eval
+from sim import record, tabletop
+from sim.expert import ScriptedExpert
+from xsvla import lerobot, runtime
 
 PHASES = ("before", "dwell", "carry")
 BEFORE, DWELL_DZ = 5, 0.01  # frames before the first close; eef rise (m) that ends the dwell
@@ -42,7 +46,7 @@ BEFORE, DWELL_DZ = 5, 0.01  # frames before the first close; eef rise (m) that e
 @dataclass
 class ProbeConfig:
     ckpt: str = "lfm.ckpt"  # policy checkpoint folder written by lfm.py
-    dataset: str = data.DEFAULT_DATASET  # tabletop-format LeRobot dataset (gripper last in the action)
+    dataset: str = record.DEFAULT_DATASET  # tabletop-format LeRobot dataset (gripper last in the action)
     dz: float = 0.0  # raise the eef height of the dwell frames' state by this many metres
     fingers: float = 0.0  # raise both finger openings of the dwell frames' state to at least this (m); 0 = off
     handover: float = -1.0  # >= 0: the expert grasps this far off centre (m), then the policy drives; < 0 = off
@@ -67,20 +71,20 @@ def grasp_phases(grip: np.ndarray, z: np.ndarray) -> list[tuple[int, str]]:
 
 def perturb(state: torch.Tensor, norm: data.Normalizer, dz: float, fingers: float) -> torch.Tensor:
     """Normalised (B, 8) states with the eef height raised by dz and the finger openings raised to >= fingers."""
-    raw = norm.unnormalize(data.STATE_KEY, state)
+    raw = norm.unnormalize(lerobot.STATE_KEY, state)
     raw[:, 2] += dz
     raw[:, 6:8] = raw[:, 6:8].clamp(min=fingers)
-    return norm.normalize(data.STATE_KEY, raw)
+    return norm.normalize(lerobot.STATE_KEY, raw)
 
 
 def probe(cfg: ProbeConfig) -> dict:
     if not (Path(cfg.ckpt) / "config.json").is_file():
         raise SystemExit(f"--ckpt {cfg.ckpt}: no checkpoint there (a folder with config.json written by lfm.py)")
     policy = model.XSVLA.from_pretrained(cfg.ckpt).eval()  # 1.
-    ds = data.LeRobotDataset(cfg.dataset, required_features=[data.STATE_KEY, data.ACTION_KEY])
+    ds = lerobot.LeRobotDataset(cfg.dataset, required_features=[lerobot.STATE_KEY, lerobot.ACTION_KEY])
     chunks = data.ChunkDataset(ds, policy.cfg.chunk_size, stats=policy.stats, image_size=policy.cfg.image_size)
     norm = data.Normalizer(policy.stats)
-    grip, z = ds.column(data.ACTION_KEY)[:, -1], ds.column(data.STATE_KEY)[:, 2]
+    grip, z = ds.column(lerobot.ACTION_KEY)[:, -1], ds.column(lerobot.STATE_KEY)[:, 2]
     frames = [(e["from_index"] + t, ph) for e in ds.episodes  # 2.
               for t, ph in grasp_phases(grip[e["from_index"]:e["to_index"]], z[e["from_index"]:e["to_index"]])]
     if not frames:
@@ -97,7 +101,7 @@ def probe(cfg: ProbeConfig) -> dict:
             noise = torch.randn((len(part), policy.cfg.chunk_size, policy.cfg.action_dim), generator=gen)
             chunk = policy.sample_actions({"images": items["images"], "state": state, "lang_tokens": tokens,
                                            "lang_mask": mask}, noise=noise)  # (B, chunk, action_dim)
-            opens += (norm.unnormalize(data.ACTION_KEY, chunk[:, 0].float())[:, -1] < 0).tolist()
+            opens += (norm.unnormalize(lerobot.ACTION_KEY, chunk[:, 0].float())[:, -1] < 0).tolist()
     res = {"checkpoint": cfg.ckpt, "dataset": cfg.dataset, "dz": cfg.dz, "fingers": cfg.fingers, "seed": cfg.seed}
     for ph in PHASES:
         got = [o for o, (_, p) in zip(opens, frames) if p == ph]
@@ -108,11 +112,8 @@ def probe(cfg: ProbeConfig) -> dict:
 
 def handover(cfg: ProbeConfig) -> dict:
     """--handover: the expert pinches, the policy holds (or not); counts over the recorded layouts."""
-    import sim_eval
-    from sim import tabletop
-    from sim.expert import ScriptedExpert
     policy = sim_eval.ModelPolicy(sim_eval.load_checkpoint(cfg.ckpt, "cpu"))
-    eps = data.LeRobotDataset(cfg.dataset).episodes
+    eps = lerobot.LeRobotDataset(cfg.dataset).episodes
     if not eps or "seed" not in eps[0]:
         raise SystemExit(f"--dataset {cfg.dataset}: its episodes record no layout 'seed' (not a tabletop recording)")
     rows, envs = [], {}
@@ -152,17 +153,14 @@ def handover(cfg: ProbeConfig) -> dict:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for f in dataclasses.fields(ProbeConfig):
-        p.add_argument(f"--{f.name}", type=type(f.default), default=f.default)
-    cfg = ProbeConfig(**vars(p.parse_args(argv)))
+    cfg, _ = runtime.parse(ProbeConfig, argv, doc=__doc__)
     try:
         res = handover(cfg) if cfg.handover >= 0 else probe(cfg)
         if cfg.json:
             Path(cfg.json).parent.mkdir(parents=True, exist_ok=True)
             Path(cfg.json).write_text(json.dumps(res, indent=1) + "\n")
         return res
-    except data.DatasetError as e:
+    except lerobot.DatasetError as e:
         raise SystemExit(f"grasp_probe.py: {e}") from None
 
 

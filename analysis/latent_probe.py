@@ -61,6 +61,8 @@ import torch
 from tqdm import tqdm
 
 import data
+from xsvla import lerobot, runtime
+from sim import record
 import model
 
 STYLE_COLOURS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14), (23, 190, 207)]
@@ -125,7 +127,7 @@ def is_other_recording(dataset: str, trained_on: str | None) -> bool:
     return not same(dataset, trained_on)
 
 
-def episode_styles(ds: data.LeRobotDataset, episodes: list[int], key: str) -> list[str]:
+def episode_styles(ds: lerobot.LeRobotDataset, episodes: list[int], key: str) -> list[str]:
     """The operator style of each episode position, from the episodes metadata."""
     have = sorted(set().union(*(e.keys() for e in ds.episodes)))
     missing = [ds.episodes[p]["episode_index"] for p in episodes if ds.episodes[p].get(key) is None]
@@ -291,17 +293,17 @@ def summary(res: dict) -> str:
             f"components explain {100 * sum(res['explained_variance']):.1f} % of its variance ({res['png']}).")
 
 
-def open_data(cfg: ProbeConfig, policy, tc: dict) -> tuple[data.LeRobotDataset, str, str]:
+def open_data(cfg: ProbeConfig, policy, tc: dict) -> tuple[lerobot.LeRobotDataset, str, str]:
     """The dataset (--dataset, else the checkpoint's) and the state/action keys the checkpoint trained on."""
-    state_key, action_key = tc.get("state_key", data.STATE_KEY), tc.get("action_key", data.ACTION_KEY)
+    state_key, action_key = tc.get("state_key", lerobot.STATE_KEY), tc.get("action_key", lerobot.ACTION_KEY)
     for key in (state_key, action_key):
         if key not in policy.stats:
             raise SystemExit(f"latent_probe.py: --ckpt {cfg.ckpt}: no normalisation stats for '{key}' "
                              f"(have: {sorted(policy.stats)})")
     try:
-        ds = data.LeRobotDataset(cfg.dataset or tc.get("dataset") or data.DEFAULT_DATASET,
+        ds = lerobot.LeRobotDataset(cfg.dataset or tc.get("dataset") or record.DEFAULT_DATASET,
                                  required_features=[state_key, action_key])
-    except data.DatasetError as e:
+    except lerobot.DatasetError as e:
         raise SystemExit(f"latent_probe.py: {e}") from None
     return ds, state_key, action_key
 
@@ -376,12 +378,7 @@ def write_results(res: dict, out: Path):
 
 
 def parse_args(argv: list[str] | None = None) -> ProbeConfig:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    comments = re.findall(r"^    (\w+): [^#\n]*#\s*(.*)$", inspect.getsource(ProbeConfig), re.M)  # (field, comment)
-    helps = {name: text.replace("%", "%%") for name, text in comments}
-    for f in dataclasses.fields(ProbeConfig):
-        p.add_argument(f"--{f.name}", type=type(f.default), default=f.default, help=helps.get(f.name))
-    return ProbeConfig(**vars(p.parse_args(argv)))
+    return runtime.parse(ProbeConfig, argv, doc=__doc__)[0]
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ a one-line message naming the file, before anything is written):
           csd_only.json    lfm.py --init csd.ckpt --no_latent
           xsvla.json       csd.py; lfm.py --init csd.ckpt                               the README pipeline
         Any other *.json (a reduced or longer budget, e.g. xsvla_3h.json) follows under its file stem.
-    results/csd/<name>/results.json   `python csd.py --eval CKPT --eval_out results/csd/<name>` (csd_eval.py), with its
+    results/csd/<name>/results.json   `python -m analysis.csd_eval --ckpt CKPT --eval_out results/csd/<name>` (csd_eval.py), with its
         confusion_{natural,balanced}.png beside it; "default" first.
     results/latent/latent.json        latent_probe.py: probe_accuracy, chance, majority, n_train, n_test
         [, state_only_accuracy, checkpoint, command], with latent.png beside it; results/latent_*/latent.json
@@ -62,6 +62,7 @@ from pathlib import Path
 from analysis.claims import CLAIMS
 from analysis.csd_report import code, csd_md, pct, readme_detail, table
 from sim.results_format import GRASP_STAGES, NUM, REACHED, check_schema, validate_results, wilson
+from xsvla import runtime
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 VARIANTS = {  # file stem -> row label: the anchors, then the paper's ablation order (Table 2)
@@ -514,11 +515,7 @@ def main(argv: list[str] | None = None) -> str:
 
 
 def parse_args(argv: list[str] | None = None) -> ResultsConfig:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    helps = dict(re.findall(r"^    (\w+): [^#\n]*#\s*(.*)$", inspect.getsource(ResultsConfig), re.M))
-    for f in dataclasses.fields(ResultsConfig):
-        p.add_argument(f"--{f.name}", type=str, default=f.default, help=helps.get(f.name, "").replace("%", "%%"))
-    return ResultsConfig(**vars(p.parse_args(argv)))
+    return runtime.parse(ResultsConfig, argv, doc=__doc__)[0]
 
 
 if __name__ == "__main__":

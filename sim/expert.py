@@ -4,16 +4,23 @@ module docstring, "Expert", has the design; the project's design notes, "The emb
 It reads privileged simulator state (object poses), so it is the demonstrator and the upper anchor, never a
 policy under test. record.py records it into the LeRobot dataset; sim_eval.py runs it as `--policy expert`.
 
-Run (the CLI lives in tabletop.py):
-    python -m sim.tabletop --expert --suite all --episodes 5 --seed 0
+Run (also the env's task list and speed bench):
+    python -m sim.expert --list
+    python -m sim.expert --expert --suite all --episodes 5 --seed 0
+    python -m sim.expert --bench
 """
+import argparse
 import dataclasses
+import json
+import time
 from dataclasses import dataclass
 
 import numpy as np
+from tqdm import tqdm
 
-from sim.tabletop import (ACTION_SCALE_M, ACTION_SCALE_YAW, EXPERT_STYLES, GRASP_Z, HALF, PLATE_H, SUITES,
-                      make_env)
+from sim.tabletop import (ACTION_SCALE_M, ACTION_SCALE_YAW, EXPERT_STYLES, GRASP_Z, HALF, PLATE_H, STEP_LIMITS, SUITES,
+                          make_env)
+from xsvla import runtime
 
 # ----------------------------------------------------------------------------- operator styles and waypoints
 @dataclass(frozen=True)
@@ -152,3 +159,66 @@ def check_expert(suite, episodes, seed, progress=None):
     return {"success": float(np.mean([v for l in by_style.values() for v in l])),
             "by_style": {k: float(np.mean(v)) for k, v in by_style.items()},
             "averaged_styles": float(np.mean(averaged)), "steps_per_episode": float(np.mean(steps))}
+
+
+# ----------------------------------------------------------------------------- bench, CLI
+def bench(steps=400, image_size=128):
+    """Control steps per second in one process (wall clock and CPU time), without and with both cameras."""
+    out = {}
+    for render in (False, True):
+        env = make_env("tabletop_long", 0, image_size=image_size, render=render)
+        expert = ScriptedExpert(0, seed=0)
+        env.reset(seed=0)
+        expert.reset(env)
+        env.step(expert.act(env))  # warm-up (renderer context creation)
+        wall, cpu = time.perf_counter(), time.process_time()
+        for _ in range(steps):
+            env.step(expert.act(env))
+        key = "render" if render else "no_render"
+        out[f"steps_per_s_{key}"] = steps / (time.perf_counter() - wall)
+        out[f"steps_per_cpu_s_{key}"] = steps / (time.process_time() - cpu)
+        env.close()
+    return out
+
+
+@dataclass
+class CLIConfig:
+    list: bool = False  # print suites, tasks and instructions
+    expert: bool = False  # run the scripted expert check and print one JSON line
+    bench: bool = False  # print env steps/s (no rendering, and two 128 px cameras) as JSON
+    suite: str = "all"  # a suite name or "all"
+    episodes: int = 2  # episodes per task and style for --expert
+    seed: int = 0  # first demonstration seed for --expert
+    image_size: int = 128  # camera resolution for --bench
+
+    def __post_init__(self):
+        if self.suite != "all" and self.suite not in SUITES:
+            raise SystemExit(f"--suite must be 'all' or one of {list(SUITES)}, got {self.suite!r}")
+        if self.episodes < 1:
+            raise SystemExit(f"--episodes must be >= 1, got {self.episodes}")
+
+
+def parse_args(argv=None):
+    return runtime.parse(CLIConfig, argv, doc=__doc__)[0]
+
+
+def main(argv=None):
+    cfg = parse_args(argv)
+    suites = list(SUITES) if cfg.suite == "all" else [cfg.suite]
+    if cfg.list:
+        for s in suites:
+            print(f"{s} (step limit {STEP_LIMITS[s]})")
+            for i, t in enumerate(SUITES[s]):
+                print(f"  {i}: {t.instruction}")
+    if cfg.bench:
+        print(json.dumps(bench(image_size=cfg.image_size)))
+    if cfg.expert:
+        with tqdm(total=sum(len(SUITES[s]) for s in suites) * cfg.episodes, desc="expert") as bar:
+            result = {s: check_expert(s, cfg.episodes, cfg.seed, bar) for s in suites}
+        print(json.dumps(result))
+    if not (cfg.list or cfg.bench or cfg.expert):
+        raise SystemExit("nothing to do: pass --list, --expert or --bench")
+
+
+if __name__ == "__main__":
+    main()

@@ -40,8 +40,41 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from data import (ACTION_KEY, DEFAULT_DATASET, DEFAULT_EPISODES_PER_TASK, FPS, LIBERO_IMAGE_KEYS, STATE_KEY,
-                  TARGET_CENTER_KEY, TARGET_VISIBLE_KEY, DatasetWriter, encode_png, tabletop_features)
+from sim import expert, tabletop
+from sim.tabletop import EXPERT_STYLES
+from xsvla.lerobot import (ACTION_KEY, FPS, INDEX_KEYS, LIBERO_IMAGE_KEYS, STATE_KEY, TARGET_CENTER_KEY,
+                           TARGET_VISIBLE_KEY, DatasetWriter, encode_png)
+from xsvla import runtime
+
+DEFAULT_DATASET = "demos/tabletop"  # relative to the current dir; the embedded dataset (gitignored)
+DEFAULT_EPISODES_PER_TASK = 10
+STATE_NAMES = ["eef_x", "eef_y", "eef_z", "axis_angle_x", "axis_angle_y", "axis_angle_z", "finger_l", "finger_r"]
+ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+
+
+def tabletop_features(image_size: int) -> dict:
+    """info.json features of a recorded tabletop dataset (index columns included)."""
+    img = {"dtype": "image", "shape": [image_size, image_size, 3], "names": ["height", "width", "channel"]}
+    feats = {
+        LIBERO_IMAGE_KEYS[0]: dict(img), LIBERO_IMAGE_KEYS[1]: dict(img),
+        STATE_KEY: {"dtype": "float32", "shape": [8], "names": STATE_NAMES},
+        ACTION_KEY: {"dtype": "float32", "shape": [7], "names": ACTION_NAMES},
+        TARGET_CENTER_KEY: {"dtype": "float32", "shape": [2], "names": ["x", "y"]},
+        TARGET_VISIBLE_KEY: {"dtype": "bool", "shape": [1], "names": None},
+    }
+    for k in INDEX_KEYS:
+        feats[k] = {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
+    return feats
+
+
+def ensure_embedded_dataset(path: str | Path = DEFAULT_DATASET) -> Path:
+    """The embedded tabletop dataset at path, recorded with the defaults if it is missing."""
+    path = Path(path)
+    if (path / "meta/info.json").exists():
+        return path
+    print(f"embedded dataset {path} is missing: recording it with the defaults (a few minutes)")
+    return record(str(path))
+
 
 @dataclass
 class RecordConfig:
@@ -68,7 +101,6 @@ class RecordConfig:
 
     def style_ids(self) -> tuple[int, ...]:
         """--styles as operator ids; "all" = every style (the default multi-operator recording)."""
-        from sim.tabletop import EXPERT_STYLES
         if self.styles == "all":
             return tuple(range(len(EXPERT_STYLES)))
         ids = []
@@ -121,8 +153,6 @@ def close_envs(envs) -> None:
 
 def _record_one(job: dict) -> dict:
     """Run one scripted demonstration; frames hold PNG bytes (encoded here, in the worker)."""
-    from sim import expert
-    from sim import tabletop
     key = (job["suite"], job["task_id"], job["image_size"])
     if key not in _ENVS:
         _ENVS[key] = tabletop.make_env(job["suite"], job["task_id"], image_size=job["image_size"])
@@ -155,7 +185,6 @@ def _record_one(job: dict) -> dict:
 def record_jobs(cfg: RecordConfig) -> list[dict]:
     """Episodes in recording order: repetition-major, so every task recurs every 40 episodes
     and the held-out tail of split_episodes covers every task; styles rotate across both."""
-    from sim import tabletop
     suites = list(tabletop.SUITES) if cfg.suite == "all" else [cfg.suite]
     bad = [s for s in suites if s not in tabletop.SUITES]
     if bad:
@@ -174,7 +203,6 @@ def record(out: str = DEFAULT_DATASET, suite: str = "all", episodes_per_task: in
            seed: int = 0, workers: int = 2, image_size: int = 128, styles: str = "all",
            action_noise: float = 0.0, grasp_jitter: float = 0.0) -> Path:
     """Record scripted multi-style demonstrations into a LeRobot v3.0 dataset; keep successes only."""
-    from sim import tabletop
     cfg = RecordConfig(out, suite, episodes_per_task, seed, workers, image_size, styles, action_noise, grasp_jitter)
     out_path = Path(cfg.out)
     if (out_path / "meta/info.json").exists():
@@ -219,12 +247,9 @@ def record(out: str = DEFAULT_DATASET, suite: str = "all", episodes_per_task: in
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in dataclasses.fields(RecordConfig):
-        parser.add_argument(f"--{f.name}", type=type(f.default), default=f.default)
-    args = parser.parse_args(argv)
+    cfg, _ = runtime.parse(RecordConfig, argv, doc=__doc__)
     try:
-        record(**vars(args))
+        record(**dataclasses.asdict(cfg))
     except ValueError as e:
         raise SystemExit(f"record.py: {e}") from None
 

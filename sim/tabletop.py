@@ -30,16 +30,13 @@ Choices (the paper is silent):
   genuinely multimodal in time: the per-step mean of the three styles' actions is at the mean of three different
   phases, so it closes the fingers above or beside the object and rarely grasps (`--expert` prints its success).
 
-Run:
-    python -m sim.tabletop --list
-    python -m sim.tabletop --expert --suite all --episodes 5 --seed 0
-    python -m sim.tabletop --bench
+Run (the CLI lives in expert.py, which drives this env):
+    python -m sim.expert --list
+    python -m sim.expert --expert --suite all --episodes 5 --seed 0
+    python -m sim.expert --bench
 """
-import argparse
 import dataclasses
-import json
 import os
-import time
 import weakref
 from dataclasses import dataclass
 
@@ -482,76 +479,3 @@ def make_env(suite, task_id, image_size=128, render=True):
     if image_size < 16:
         raise ValueError(f"image_size must be >= 16, got {image_size}")
     return TabletopEnv(SUITES[suite][task_id], image_size=image_size, render=render)
-
-
-# ----------------------------------------------------------------------------- bench, CLI
-def bench(steps=400, image_size=128):
-    """Control steps per second in one process (wall clock and CPU time), without and with both cameras."""
-    from sim.expert import ScriptedExpert
-    out = {}
-    for render in (False, True):
-        env = make_env("tabletop_long", 0, image_size=image_size, render=render)
-        expert = ScriptedExpert(0, seed=0)
-        env.reset(seed=0)
-        expert.reset(env)
-        env.step(expert.act(env))  # warm-up (renderer context creation)
-        wall, cpu = time.perf_counter(), time.process_time()
-        for _ in range(steps):
-            env.step(expert.act(env))
-        key = "render" if render else "no_render"
-        out[f"steps_per_s_{key}"] = steps / (time.perf_counter() - wall)
-        out[f"steps_per_cpu_s_{key}"] = steps / (time.process_time() - cpu)
-        env.close()
-    return out
-
-
-@dataclass
-class CLIConfig:
-    list: bool = False  # print suites, tasks and instructions
-    expert: bool = False  # run the scripted expert check and print one JSON line
-    bench: bool = False  # print env steps/s (no rendering, and two 128 px cameras) as JSON
-    suite: str = "all"  # a suite name or "all"
-    episodes: int = 2  # episodes per task and style for --expert
-    seed: int = 0  # first demonstration seed for --expert
-    image_size: int = 128  # camera resolution for --bench
-
-    def __post_init__(self):
-        if self.suite != "all" and self.suite not in SUITES:
-            raise SystemExit(f"--suite must be 'all' or one of {list(SUITES)}, got {self.suite!r}")
-        if self.episodes < 1:
-            raise SystemExit(f"--episodes must be >= 1, got {self.episodes}")
-
-
-def parse_args(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    for f in dataclasses.fields(CLIConfig):
-        if f.type is bool or f.type == "bool":
-            p.add_argument(f"--{f.name}", action="store_true")
-        else:
-            p.add_argument(f"--{f.name}", type=type(f.default), default=f.default)
-    return CLIConfig(**vars(p.parse_args(argv)))
-
-
-def main(argv=None):
-    cfg = parse_args(argv)
-    suites = list(SUITES) if cfg.suite == "all" else [cfg.suite]
-    if cfg.list:
-        for s in suites:
-            print(f"{s} (step limit {STEP_LIMITS[s]})")
-            for i, t in enumerate(SUITES[s]):
-                print(f"  {i}: {t.instruction}")
-    if cfg.bench:
-        print(json.dumps(bench(image_size=cfg.image_size)))
-    if cfg.expert:
-        from tqdm import tqdm
-
-        from sim.expert import check_expert
-        with tqdm(total=sum(len(SUITES[s]) for s in suites) * cfg.episodes, desc="expert") as bar:
-            result = {s: check_expert(s, cfg.episodes, cfg.seed, bar) for s in suites}
-        print(json.dumps(result))
-    if not (cfg.list or cfg.bench or cfg.expert):
-        raise SystemExit("nothing to do: pass --list, --expert or --bench")
-
-
-if __name__ == "__main__":
-    main()

@@ -1,5 +1,5 @@
 """csd.py and teacher.py: quantisation, flip table, sampling weights, label-token loss, parsers, the Qwen3-VL teacher path on a
-tiny random model, a 2-step run that resumes, two processes under torchrun, the learning curve (eval does not disturb training); csd_eval.py: `csd.py --eval` on a tiny dataset."""
+tiny random model, a 2-step run that resumes, two processes under torchrun, the learning curve (eval does not disturb training); csd_eval.py: `python -m analysis.csd_eval` on a tiny dataset."""
 import contextlib
 import json
 import os
@@ -14,8 +14,9 @@ import torch
 
 import csd
 from analysis import csd_eval
-import data
-from xsvla import teacher
+from xsvla import lerobot
+from sim import record
+from xsvla import runtime, teacher
 
 
 # ----------------------------------------------------------------------------- fixtures
@@ -25,7 +26,7 @@ TWO_STEP = "pick up the red cube and then push the red cube"  # the last (held-o
 def _write_dataset(root, episodes=5, frames=12, size=64, seed=0):
     """A LeRobot dataset of coloured squares whose centers are the oracle targets (a few not visible)."""
     rng = np.random.default_rng(seed)
-    w = data.DatasetWriter(root, data.tabletop_features(size))
+    w = lerobot.DatasetWriter(root, record.tabletop_features(size))
     for e in range(episodes):
         imgs, xy = np.full((frames, size, size, 3), 128, np.uint8), np.zeros((frames, 2), np.float32)
         for t in range(frames):
@@ -34,9 +35,9 @@ def _write_dataset(root, episodes=5, frames=12, size=64, seed=0):
             xy[t] = (cx * 1000 / size, cy * 1000 / size)
         vis = np.ones(frames, bool)
         vis[-1] = False
-        w.add_episode({data.LIBERO_IMAGE_KEYS[0]: imgs, data.LIBERO_IMAGE_KEYS[1]: imgs,
-                       data.STATE_KEY: np.zeros((frames, 8)), data.ACTION_KEY: np.zeros((frames, 7)),
-                       data.TARGET_CENTER_KEY: xy, data.TARGET_VISIBLE_KEY: vis},
+        w.add_episode({lerobot.LIBERO_IMAGE_KEYS[0]: imgs, lerobot.LIBERO_IMAGE_KEYS[1]: imgs,
+                       lerobot.STATE_KEY: np.zeros((frames, 8)), lerobot.ACTION_KEY: np.zeros((frames, 7)),
+                       lerobot.TARGET_CENTER_KEY: xy, lerobot.TARGET_VISIBLE_KEY: vis},
                       task=TWO_STEP if e == episodes - 1 else ["pick up the red cube", "push the red cube"][e % 2])
     return w.close()
 
@@ -176,7 +177,7 @@ def test_length_groups_trim_padding_and_keep_the_batch_loss_and_gradient(student
 
 def test_image_only_batches_carry_no_instruction_and_no_position(tiny_ds, student):
     _, proc = student
-    ds = data.LeRobotDataset(tiny_ds)
+    ds = lerobot.LeRobotDataset(tiny_ds)
     items = [(i, "top left") for i in range(8)]
     weights = torch.ones(8, dtype=torch.float64)
     for image_only, target in ((True, " robot manipulation"), (False, None)):
@@ -228,16 +229,16 @@ def _tiny_qwen(folder):
 
 def test_qwen_teacher_tiny_end_to_end(tiny_ds, tmp_path):
     qwen = teacher.load_qwen_teacher(str(_tiny_qwen(tmp_path / "qwen")), torch.device("cpu"), batch_size=4)
-    ds = data.LeRobotDataset(tiny_ds)
+    ds = lerobot.LeRobotDataset(tiny_ds)
     prompt = qwen.prompt("pick up the red cube")
     assert "<|image_pad|>" in prompt and "pick up the red cube" in prompt and prompt.endswith("assistant\n")
-    texts = qwen.generate([ds.image(data.LIBERO_IMAGE_KEYS[0], i) for i in range(3)], [ds.tasks[0]] * 3)
-    assert len(texts) == 3 and texts == qwen.generate([ds.image(data.LIBERO_IMAGE_KEYS[0], i) for i in range(3)],
+    texts = qwen.generate([ds.image(lerobot.LIBERO_IMAGE_KEYS[0], i) for i in range(3)], [ds.tasks[0]] * 3)
+    assert len(texts) == 3 and texts == qwen.generate([ds.image(lerobot.LIBERO_IMAGE_KEYS[0], i) for i in range(3)],
                                                          [ds.tasks[0]] * 3)  # greedy: deterministic
     canned = iter(['{"x": 900, "y": 100, "confidence": 0.8}', '{"x": 10, "y": 10, "confidence": 0.2}', "garbage"] * 10)
     qwen.generate = lambda images, instr: [next(canned) for _ in images]  # what a real teacher might print
     store = teacher.LabelStore(tmp_path / "labels.parquet")
-    teacher.label_frames(ds, qwen, np.arange(6), store, data.LIBERO_IMAGE_KEYS[0])
+    teacher.label_frames(ds, qwen, np.arange(6), store, lerobot.LIBERO_IMAGE_KEYS[0])
     rows = [store.get(0, f) for f in range(6)]
     assert [r["label"] for r in rows] == ["top right", None, None] * 2  # c >= 0.5 kept, low c and garbage rejected
     assert rows[0]["teacher"] == "qwen" and qwen.reasons["no_json"] == 2
@@ -248,7 +249,7 @@ def test_qwen_teacher_tiny_end_to_end(tiny_ds, tmp_path):
 # ----------------------------------------------------------------------------- training and eval
 def _flags(ds, out, steps, *extra):
     return ["--dataset", str(ds), "--out", str(out), "--steps", str(steps), "--batch_size", "2", "--log_every", "1",
-            "--save_every", "2", "--warmup_steps", "2", "--schedule", "constant", "--eval_after", "false",
+            "--save_every", "2", "--warmup_steps", "2", "--schedule", "constant",
             "--frame_stride", "2", "--eval_every", "0", *extra]  # no learning curve unless a test asks
 
 
@@ -299,7 +300,7 @@ def test_torchrun_two_processes_gloo(tiny_ds, tmp_path):
 
 
 def test_two_steps_then_resume_matches_four_straight(tiny_ds, trained, tmp_path):
-    csd.main(_flags(tiny_ds, tmp_path / "b.ckpt", 4, "--smoke", "1e-9"))  # stops after 1 step
+    csd.main(_flags(tiny_ds, tmp_path / "b.ckpt", 4, "--stop_after", "1"))  # stops after 1 step
     assert len(_losses(tmp_path / "b.ckpt")) == 1
     csd.main(_flags(tiny_ds, tmp_path / "b.ckpt", 2, "--resume", "true"))  # to step 2
     csd.main(_flags(tiny_ds, tmp_path / "b.ckpt", 4, "--resume", "true"))  # to step 4
@@ -317,16 +318,15 @@ def test_two_steps_then_resume_matches_four_straight(tiny_ds, trained, tmp_path)
 
 
 def test_dtype_picks_the_autocast_and_bf16_trains_on_cpu(tiny_ds, trained, tmp_path, capsys, monkeypatch):
-    import model
     cpu = torch.device("cpu")
-    assert not model.use_bf16("auto", cpu, paper_scale=False)
-    assert model.use_bf16("auto", cpu, paper_scale=True) == model.cpu_bf16_matmul()  # AMX / AVX-512 BF16 only
+    assert not runtime.use_bf16("auto", cpu, paper_scale=False)
+    assert runtime.use_bf16("auto", cpu, paper_scale=True) == runtime.cpu_bf16_matmul()  # AMX / AVX-512 BF16 only
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
-    assert model.cpu_bf16_matmul() and model.use_bf16("auto", cpu, paper_scale=True)
+    assert runtime.cpu_bf16_matmul() and runtime.use_bf16("auto", cpu, paper_scale=True)
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
-    assert not model.use_bf16("auto", cpu, paper_scale=True)  # an AVX2-only CPU: bf16 would be converted, fp32
-    assert model.use_bf16("bf16", cpu, False) and not model.use_bf16("fp32", cpu, True)
+    assert not runtime.use_bf16("auto", cpu, paper_scale=True)  # an AVX2-only CPU: bf16 would be converted, fp32
+    assert runtime.use_bf16("bf16", cpu, False) and not runtime.use_bf16("fp32", cpu, True)
     capsys.readouterr()
     csd.main(_flags(tiny_ds, tmp_path / "bf16.ckpt", 4, "--dtype", "bf16"))
     assert "bf16 autocast" in capsys.readouterr().out
@@ -340,9 +340,9 @@ def test_dtype_picks_the_autocast_and_bf16_trains_on_cpu(tiny_ds, trained, tmp_p
 
 def test_eval_writes_manifests_and_metrics(trained, tmp_path):
     out = tmp_path / "eval"
-    flags = ["--eval", str(trained), "--eval_out", str(out), "--natural_size", "10", "--balanced_per_class", "4",
+    flags = ["--ckpt", str(trained), "--eval_out", str(out), "--natural_size", "10", "--balanced_per_class", "4",
              "--eval_max_new_tokens", "4"]
-    res = csd.main(flags)
+    res = csd_eval.main(flags)
     man = json.loads((out / "manifests.json").read_text())["manifests"]
     assert len(man["natural"]) == 10 and len({r["index"] for r in man["natural"]}) == 10
     assert all(r["episode_index"] == 4 for r in man["natural"])  # the held-out episode (last 20 %)
@@ -351,7 +351,7 @@ def test_eval_writes_manifests_and_metrics(trained, tmp_path):
     nat = res["manifests"]["natural"]
     refs = [r["label"] for r in man["natural"]]
     assert nat["majority"]["correct"] == Counter(refs).most_common(1)[0][1]
-    assert nat["majority"] == csd_eval.score(refs, [nat["majority_label"]] * len(refs))
+    assert nat["majority"] == csd.score(refs, [nat["majority_label"]] * len(refs))
     assert nat["paired"]["only_A"] + nat["paired"]["only_B"] + nat["paired"]["both"] + nat["paired"]["neither"] == 10
     assert sum(map(sum, nat["model"]["confusion"]["counts"])) == 10
     # the held-out episode 4 is the two-step one; this dataset's episodes name no suite
@@ -367,10 +367,10 @@ def test_eval_writes_manifests_and_metrics(trained, tmp_path):
     samples = [json.loads(l) for l in (out / "samples_natural.jsonl").read_text().splitlines()]
     assert len(samples) == 10 and "raw_model" in samples[0] and "raw_untrained" in samples[0]
     assert res["compare"] is False and "| untrained (tiny) |" in (out / "results.md").read_text()
-    res2 = csd.main(flags)  # the saved manifests are reused: identical frames, identical scores
+    res2 = csd_eval.main(flags)  # the saved manifests are reused: identical frames, identical scores
     assert res2["manifests"]["natural"]["model"] == nat["model"]
     # --compare: model B is that checkpoint, named as compared; the checkpoint against itself agrees frame by frame
-    res3 = csd.main(flags + ["--compare", str(trained)])
+    res3 = csd_eval.main(flags + ["--compare", str(trained)])
     n3 = res3["manifests"]["natural"]
     assert res3["compare"] is True and n3["untrained"] == n3["model"] == nat["model"]
     assert n3["paired"]["only_A"] == n3["paired"]["only_B"] == 0 and n3["paired"]["both"] == nat["model"]["correct"]
@@ -387,7 +387,7 @@ def test_learning_curve_presets():
 
 
 def test_image_only_has_no_learning_curve(tiny_ds):
-    ds = data.LeRobotDataset(tiny_ds)
+    ds = lerobot.LeRobotDataset(tiny_ds)
     cfg = csd.CSDConfig(dataset=str(tiny_ds), eval_every=3, eval_every_frames=4)
     _, items, held = csd.prepare_labels(cfg, ds, torch.device("cpu"))
     assert len(csd.curve_frames(cfg, ds, items, held)["heldout"]) == 4
@@ -396,7 +396,7 @@ def test_image_only_has_no_learning_curve(tiny_ds):
 
 
 def test_bool_flags_alone_mean_true_and_reject_nonsense():
-    assert csd.parse_config(["--resume"])[0].resume is True  # model.flag_bool, as in lfm.py and bench.py
+    assert csd.parse_config(["--resume"])[0].resume is True  # runtime.flag_bool, as in lfm.py and bench.py
     assert csd.parse_config(["--resume", "false"])[0].resume is False
     assert csd.parse_config(["--jitter", "0"])[0].jitter is False
     with pytest.raises(SystemExit):
@@ -414,22 +414,22 @@ def test_learning_curve_records_and_training_undisturbed(tiny_ds, trained, tmp_p
         assert 0 <= r["heldout_micro"] <= 1 and 0 <= r["train_micro"] <= 1 and r["eval_s"] >= 0
     assert len(_losses(on)) == 4 and _losses(on) == _losses(trained)  # eval neither reorders data nor touches the RNG
     assert json.loads((on / "csd_config.json").read_text())["eval_every"] == 3
-    ev = tmp_path / "eval"  # --eval copies the checkpoint's curve beside its scores
-    csd.main(["--eval", str(on), "--eval_out", str(ev), "--natural_size", "4", "--balanced_per_class", "2",
+    ev = tmp_path / "eval"  # csd_eval copies the checkpoint's curve beside its scores
+    csd_eval.main(["--ckpt", str(on), "--eval_out", str(ev), "--natural_size", "4", "--balanced_per_class", "2",
               "--eval_max_new_tokens", "3"])
     assert [json.loads(l) for l in (ev / "curve.jsonl").read_text().splitlines()] == curve
 
 
 def test_curve_point_scores_fixed_frames_and_restores_training_state(tiny_ds, trained, tmp_path):
-    ds = data.LeRobotDataset(tiny_ds)
+    ds = lerobot.LeRobotDataset(tiny_ds)
     cfg = csd.CSDConfig(dataset=str(tiny_ds), eval_every_frames=4, eval_max_new_tokens=4, freeze_vision=True)
     _, items, held = csd.prepare_labels(cfg, ds, torch.device("cpu"))
-    samples = csd_eval.curve_samples(ds, items, held, cfg)
-    natural = csd_eval.make_manifests(ds, held, cfg)["natural"]
+    samples = csd.curve_samples(ds, items, held, cfg)
+    natural = csd.natural_manifest(ds, held, cfg)
     assert [r["index"] for r in samples["heldout"]] == [natural[j]["index"] for j in (0, 2, 5, 8)]  # spread, 11 frames
     assert len({r["index"] for r in samples["train"]}) == 4 and {r["episode_index"] for r in samples["train"]} <= {0, 1, 2, 3}
     assert all(r["label"] == dict(items)[r["index"]] for r in samples["train"])
-    assert samples == csd_eval.curve_samples(ds, items, held, cfg)  # fixed: the same frames at every point
+    assert samples == csd.curve_samples(ds, items, held, cfg)  # fixed: the same frames at every point
     vlm, proc = csd.load_student(str(trained), 0, 0)
     vlm.train()
     state = torch.get_rng_state()
@@ -438,9 +438,9 @@ def test_curve_point_scores_fixed_frames_and_restores_training_state(tiny_ds, tr
     assert torch.equal(torch.get_rng_state(), state)
     assert vlm.training and vlm.model.text_model.training and not vlm.model.vision_model.training  # frozen: eval
     assert json.loads(log.read_text()) == rec and rec["step"] == 7 and rec["eval_frames"] == 4
-    raw = csd_eval.predict(vlm, proc, ds, samples["heldout"], cfg, torch.device("cpu"), "check")
+    raw = csd.predict(vlm, proc, ds, samples["heldout"], cfg, torch.device("cpu"), "check")
     refs = [r["label"] for r in samples["heldout"]]
-    assert rec["heldout_micro"] == round(csd_eval.score(refs, [csd.parse_label(t) for t in raw])["micro"], 4)
+    assert rec["heldout_micro"] == round(csd.score(refs, [csd.parse_label(t) for t in raw])["micro"], 4)
 
 
 def test_label_store_round_trip(tmp_path):

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 import data
+from xsvla import lerobot
 from analysis import grasp_probe
 import lfm
 from synthetic import write_random_dataset
@@ -21,18 +22,18 @@ def test_phases_follow_the_recorded_gripper_and_height():
 
 
 def test_perturb_moves_only_height_and_fingers():
-    stats = {data.STATE_KEY: {"mean": np.zeros(8), "std": np.full(8, 0.5)}}
+    stats = {lerobot.STATE_KEY: {"mean": np.zeros(8), "std": np.full(8, 0.5)}}
     norm = data.Normalizer(stats)
     raw = torch.tensor([[0.1, 0.2, 0.05, 0, 0, 1.5, 0.045, 0.07]])
-    out = norm.unnormalize(data.STATE_KEY, grasp_probe.perturb(norm.normalize(data.STATE_KEY, raw), norm, 0.03, 0.06))
+    out = norm.unnormalize(lerobot.STATE_KEY, grasp_probe.perturb(norm.normalize(lerobot.STATE_KEY, raw), norm, 0.03, 0.06))
     assert torch.allclose(out, torch.tensor([[0.1, 0.2, 0.08, 0, 0, 1.5, 0.06, 0.07]]), atol=1e-6)
 
 
 def test_probe_counts_every_phase_frame_and_repeats(tmp_path):
     ds = write_random_dataset(tmp_path / "demos", 3, 12, ["pick up the red cube"])
     lfm.main(["--smoke", "--dataset", ds, "--out", str(tmp_path / "p.ckpt"), "--threads", "1", "--no_latent"])
-    d = data.LeRobotDataset(ds)
-    grip, z = d.column(data.ACTION_KEY)[:, -1], d.column(data.STATE_KEY)[:, 2]
+    d = lerobot.LeRobotDataset(ds)
+    grip, z = d.column(lerobot.ACTION_KEY)[:, -1], d.column(lerobot.STATE_KEY)[:, 2]
     want = [ph for e in d.episodes
             for _, ph in grasp_probe.grasp_phases(grip[e["from_index"]:e["to_index"]], z[e["from_index"]:e["to_index"]])]
     args = ["--ckpt", str(tmp_path / "p.ckpt"), "--dataset", ds, "--batch_size", "4"]

@@ -10,6 +10,7 @@ import torch
 from PIL import Image
 
 import data
+from xsvla import lerobot
 from analysis import latent_probe as lp
 import lfm
 import model
@@ -93,10 +94,10 @@ def test_other_recording_is_told_from_the_checkpoints_own(tmp_path):
 
 
 def test_chunks_match_chunkdataset_without_images(dataset, ckpt):
-    ds = data.LeRobotDataset(dataset)
+    ds = lerobot.LeRobotDataset(dataset)
     policy = model.XSVLA.from_pretrained(str(ckpt))
     k = policy.cfg.chunk_size
-    chunks = lp.StateActionChunks(ds, k, data.STATE_KEY, data.ACTION_KEY, [6, 7], policy.stats, stride=3)
+    chunks = lp.StateActionChunks(ds, k, lerobot.STATE_KEY, lerobot.ACTION_KEY, [6, 7], policy.stats, stride=3)
     ref = data.ChunkDataset(ds, k, episodes=[6, 7], stats=policy.stats, image_size=32)
     assert len(chunks) == 2 * len(range(0, T, 3))
     for j, i in ((0, 0), (1, 3), (4, 12), (5, 14)):  # chunk j is frame i of episodes 6, 7 (frame 12: 2 real steps)
@@ -108,9 +109,9 @@ def test_chunks_match_chunkdataset_without_images(dataset, ckpt):
 
 
 def test_untrained_encoder_control_is_seeded_fresh_and_leaves_the_global_generator(dataset, ckpt):
-    ds = data.LeRobotDataset(dataset)
+    ds = lerobot.LeRobotDataset(dataset)
     policy = model.XSVLA.from_pretrained(str(ckpt)).eval()
-    chunks = lp.StateActionChunks(ds, policy.cfg.chunk_size, data.STATE_KEY, data.ACTION_KEY, [6, 7], policy.stats, 3)
+    chunks = lp.StateActionChunks(ds, policy.cfg.chunk_size, lerobot.STATE_KEY, lerobot.ACTION_KEY, [6, 7], policy.stats, 3)
     after = []
     for seed in (0, 1):
         torch.manual_seed(123)
@@ -145,7 +146,7 @@ def test_end_to_end_writes_json_and_png(result, dataset):
     assert len(ev) == 2 and ev[0] >= ev[1] > 0 and sum(ev) <= 1 + 1e-9
     assert saved["checkpoint"]["steps"] == 4 and saved["checkpoint"]["kl_weight"] == lfm.PRESETS["tiny"]["kl_weight"]
     assert saved["stride"] == 3 and saved["seed"] == 0 and "--stride 3" in saved["command"]
-    assert saved["dataset"] == str(data.LeRobotDataset(dataset).root)  # the checkpoint's dataset by default
+    assert saved["dataset"] == str(lerobot.LeRobotDataset(dataset).root)  # the checkpoint's dataset by default
     with Image.open(out / "latent.png") as im:
         assert im.size == (800, 800) and im.mode == "RGB"
         assert len(np.unique(np.asarray(im).reshape(-1, 3), axis=0)) > 3  # points and text drawn, not blank

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 import data
+from xsvla import lerobot
 from xsvla import runtime
 import lfm
 from xsvla import backbone
@@ -23,7 +24,7 @@ TASKS = ["pick up the red cube and place it on the plate", "put the blue cylinde
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory) -> str:
-    """4 episodes x 12 frames of 32 px frames written with data.DatasetWriter (no simulator needed)."""
+    """4 episodes x 12 frames of 32 px frames written with lerobot.DatasetWriter (no simulator needed)."""
     return write_random_dataset(tmp_path_factory.mktemp("ds") / "tiny_demos", 4, 12, TASKS)
 
 
@@ -55,10 +56,10 @@ def test_schedules_exact():
         pytest.approx([0.0, 1e-6, 0.0025, 0.005, 0.01, 0.01], rel=1e-12, abs=0)
     assert lfm.kl_weight_at(0, 0.5, 0) == 0.5
     # lr: linear warmup to the peak, cosine to min_lr at the last step
-    assert [lfm.lr_at(s, 1e-3, 1e-5, 4, 14) for s in (0, 1, 3)] == [2.5e-4, 5e-4, 1e-3]
-    assert lfm.lr_at(4, 1e-3, 1e-5, 4, 14) == 1e-3
-    assert math.isclose(lfm.lr_at(8, 1e-3, 1e-5, 4, 14), 1e-5 + 0.5 * (1e-3 - 1e-5) * (1 + math.cos(math.pi * 4 / 9)))
-    assert lfm.lr_at(13, 1e-3, 1e-5, 4, 14) == 1e-5
+    assert [runtime.lr_at(s, 1e-3, 1e-5, 4, 14) for s in (0, 1, 3)] == [2.5e-4, 5e-4, 1e-3]
+    assert runtime.lr_at(4, 1e-3, 1e-5, 4, 14) == 1e-3
+    assert math.isclose(runtime.lr_at(8, 1e-3, 1e-5, 4, 14), 1e-5 + 0.5 * (1e-3 - 1e-5) * (1 + math.cos(math.pi * 4 / 9)))
+    assert runtime.lr_at(13, 1e-3, 1e-5, 4, 14) == 1e-5
     # the tiny preset keeps the paper's warmup / length ratio
     assert lfm.TrainConfig(steps=3200).resolved().kl_warmup_steps == 200
     assert lfm.TrainConfig(preset="paper").resolved().kl_warmup_steps == 10_000
@@ -100,8 +101,8 @@ def test_sampler_is_a_pure_function_of_seed_step_rank():
 def test_smoke_writes_loadable_checkpoint_and_composes_the_loss(dataset, straight):
     out = straight
     policy = model.XSVLA.from_pretrained(str(out))
-    assert set(policy.stats) == {data.STATE_KEY, data.ACTION_KEY}
-    assert len(policy.stats[data.STATE_KEY]["mean"]) == 8 and len(policy.stats[data.ACTION_KEY]["mean"]) == 7
+    assert set(policy.stats) == {lerobot.STATE_KEY, lerobot.ACTION_KEY}
+    assert len(policy.stats[lerobot.STATE_KEY]["mean"]) == 8 and len(policy.stats[lerobot.ACTION_KEY]["mean"]) == 7
     assert json.loads((out / "config.json").read_text())  # the HF-layout config is there
     assert torch.load(out / lfm.TRAIN_STATE, weights_only=True)["step"] == 4
     lines = train_lines(out)
@@ -116,7 +117,7 @@ def test_smoke_writes_loadable_checkpoint_and_composes_the_loss(dataset, straigh
     assert [m["step"] for m in evals] == [2, 4] and all(m["eval_split"] == "heldout" for m in evals)
     assert evals[-1]["eval_flow_loss_z"] != evals[-1]["eval_flow_loss_z0"]  # z = 0 really replaces the posterior
     batch = next(iter(torch.utils.data.DataLoader(
-        data.ChunkDataset(data.LeRobotDataset(dataset), policy.cfg.chunk_size, stats=policy.stats,
+        data.ChunkDataset(lerobot.LeRobotDataset(dataset), policy.cfg.chunk_size, stats=policy.stats,
                           image_size=policy.cfg.image_size), batch_size=2)))
     b = lfm.to_device(batch, policy, torch.device("cpu"))
     assert policy.sample_actions(b).shape == (2, policy.cfg.chunk_size, 7)

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-import data
+from xsvla import lerobot
 from sim import expert
 from sim import record
 from sim import tabletop
@@ -14,8 +14,8 @@ def test_record_reads_back_frame_exact(tmp_path):
     """A tiny real recording (one suite, one demo per task, 2 worker processes) against a re-run."""
     out = record.record(str(tmp_path / "rec"), suite="tabletop_spatial", episodes_per_task=1, seed=3, workers=2,
                       image_size=32)
-    ds = data.LeRobotDataset(out, required_features=[*data.LIBERO_IMAGE_KEYS, data.STATE_KEY, data.ACTION_KEY,
-                                                     data.TARGET_CENTER_KEY, data.TARGET_VISIBLE_KEY])
+    ds = lerobot.LeRobotDataset(out, required_features=[*lerobot.LIBERO_IMAGE_KEYS, lerobot.STATE_KEY, lerobot.ACTION_KEY,
+                                                     lerobot.TARGET_CENTER_KEY, lerobot.TARGET_VISIBLE_KEY])
     info = json.loads((out / "meta/info.json").read_text())
     assert ds.num_episodes >= 1 and info["tabletop"]["attempted"] == 10
     assert ds.num_episodes + info["tabletop"]["discarded"] == 10
@@ -30,12 +30,12 @@ def test_record_reads_back_frame_exact(tmp_path):
     for i in range(ep["from_index"], ep["to_index"]):
         item = ds[i]
         action = operator.act(env)
-        np.testing.assert_array_equal(item[data.ACTION_KEY], action)
-        np.testing.assert_array_equal(item[data.STATE_KEY], obs["state"])
-        np.testing.assert_array_equal(item[data.LIBERO_IMAGE_KEYS[0]], obs["agentview_image"])
-        np.testing.assert_array_equal(item[data.LIBERO_IMAGE_KEYS[1]], obs["wrist_image"])
-        np.testing.assert_array_equal(item[data.TARGET_CENTER_KEY], inf["target_center"])
-        assert item[data.TARGET_VISIBLE_KEY] == inf["target_visible"] and item["task"] == env.instruction
+        np.testing.assert_array_equal(item[lerobot.ACTION_KEY], action)
+        np.testing.assert_array_equal(item[lerobot.STATE_KEY], obs["state"])
+        np.testing.assert_array_equal(item[lerobot.LIBERO_IMAGE_KEYS[0]], obs["agentview_image"])
+        np.testing.assert_array_equal(item[lerobot.LIBERO_IMAGE_KEYS[1]], obs["wrist_image"])
+        np.testing.assert_array_equal(item[lerobot.TARGET_CENTER_KEY], inf["target_center"])
+        assert item[lerobot.TARGET_VISIBLE_KEY] == inf["target_visible"] and item["task"] == env.instruction
         obs, _, _, _, inf = env.step(action)
     assert inf["success"]  # the last recorded action completed the task
     record.close_envs([env])
@@ -49,7 +49,7 @@ def test_record_refuses_an_existing_dataset_and_an_unknown_suite(tmp_path):
         record.main(["--suite", "tabletop_nope", "--out", str(tmp_path / "other"), "--workers", "0"])
     with pytest.raises(SystemExit, match="episodes_per_task must be >= 1"):
         record.main(["--episodes_per_task", "0", "--out", str(tmp_path / "other")])
-    assert data.ensure_embedded_dataset(out) == out  # present: not re-recorded
+    assert record.ensure_embedded_dataset(out) == out  # present: not re-recorded
 
 
 def test_styles_choose_the_operators_on_the_same_layouts():
@@ -90,12 +90,12 @@ def test_a_noisy_recording_keeps_the_operators_action_at_the_state_it_reached():
     operator, noise = expert.ScriptedExpert(job["style"], seed=job["seed"]), record.ActionNoise(0.5, job["seed"])
     obs, _ = env.reset(seed=job["seed"])
     operator.reset(env)
-    for state, action in zip(noisy["frames"][data.STATE_KEY], noisy["frames"][data.ACTION_KEY]):
+    for state, action in zip(noisy["frames"][lerobot.STATE_KEY], noisy["frames"][lerobot.ACTION_KEY]):
         np.testing.assert_array_equal(state, obs["state"])
         np.testing.assert_array_equal(action, operator.act(env))
         obs, *_ = env.step(noise(action))
-    n = min(len(noisy["frames"][data.STATE_KEY]), len(clean["frames"][data.STATE_KEY]))
-    drift = np.abs(noisy["frames"][data.STATE_KEY][:n, :3] - clean["frames"][data.STATE_KEY][:n, :3]).max()
+    n = min(len(noisy["frames"][lerobot.STATE_KEY]), len(clean["frames"][lerobot.STATE_KEY]))
+    drift = np.abs(noisy["frames"][lerobot.STATE_KEY][:n, :3] - clean["frames"][lerobot.STATE_KEY][:n, :3]).max()
     assert drift > 0.005  # the noise moved the arm off the clean path (metres)
     record.close_envs([env] + list(record._ENVS.values()))
     record._ENVS.clear()

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 import data
+from xsvla import lerobot
 from sim import libero_env
 from sim import record
 import sim_eval
@@ -36,8 +37,8 @@ def tiny_ckpt(tmp_path_factory):
     import model
     torch.manual_seed(0)
     policy = model.XSVLA(model.XSVLAConfig.preset("tiny"))
-    stats = {data.STATE_KEY: {"mean": [0.0] * 8, "std": [0.1] * 8},
-             data.ACTION_KEY: {"mean": [0.0] * 7, "std": [0.5] * 7}}
+    stats = {lerobot.STATE_KEY: {"mean": [0.0] * 8, "std": [0.1] * 8},
+             lerobot.ACTION_KEY: {"mean": [0.0] * 7, "std": [0.5] * 7}}
     path = tmp_path_factory.mktemp("ckpt") / "tiny.ckpt"
     policy.save_pretrained(path, stats=stats, train_config={"steps": 0, "note": "random init"})
     return str(path)
@@ -81,12 +82,12 @@ def test_demo_layouts_replay_the_recorded_layouts(tmp_path):
                                            "pinched_let_go": 0}
     assert [ep["let_go"] for ep in episodes(out)] == [False, False]
     assert [ep["init_state"] for ep in episodes(out)] == [-1, -1]
-    recorded = data.LeRobotDataset(ds)
+    recorded = lerobot.LeRobotDataset(ds)
     env = tabletop.make_env("tabletop_goal", 3, render=False)
     for ep in (m for m in recorded.episodes if m["task_id"] == 3):  # the job's layout is the recording's
         env.reset(seed=int(ep["seed"]))
         frame = recorded[ep["dataset_from_index"]]
-        assert np.allclose(env.state(), np.asarray(frame[data.STATE_KEY]), atol=1e-5)
+        assert np.allclose(env.state(), np.asarray(frame[lerobot.STATE_KEY]), atol=1e-5)
     with pytest.raises(SystemExit, match="fewer than --episodes_per_task"):
         run(tmp_path, "--policy", "expert", "--suite", "tabletop_goal", "--tasks", "3", "--episodes_per_task", "3",
             "--demo_layouts", str(ds))

@@ -1,17 +1,131 @@
-"""Process setup for the training scripts (csd.py, lfm.py): the device, the torchrun process group, CPU threads,
-SIGTERM handled like Ctrl-C so that an interrupted run keeps its finished steps, and (lfm.py) a data order that is
-a pure function of (seed, step, rank), so that a resumed run repeats an uninterrupted one.
+"""What every script shares: the one dataclass-to-flags parser, the device and precision rule, the torchrun
+process group and CPU threads, SIGTERM handled like Ctrl-C (an interrupted run keeps its finished steps), the one
+learning-rate schedule, the one atomic checkpoint writer, and a data order that is a pure function of (seed, step,
+rank), so that a resumed run repeats an uninterrupted one.
+
+Flags: `--name value` per field of a config dataclass, flat (no dotted namespaces); a bool flag alone means true and
+`--name false` / `--name 0` turns it off; the help is the field's trailing comment. A preset fills the fields the
+command line did not give and prints what it changed, so a run says where it departs from the paper's defaults.
 
 torchrun sets WORLD_SIZE, RANK, LOCAL_RANK and LOCAL_WORLD_SIZE; a plain run is rank 0 of 1. On CPU each process
 gets cores / local processes - its loader workers threads (at least 1): oversubscribed cores stall every parallel
 op (lfm.py measured a tiny training step 17x slower with two threads per core).
 """
+import argparse
 import contextlib
+import dataclasses
+import inspect
+import math
 import os
+import re
+import shutil
 import signal
+import sys
+import typing
+from pathlib import Path
 
 import torch
 import torch.distributed as dist
+
+
+# ----------------------------------------------------------------------------- flags
+def flag_bool(s: str) -> bool:
+    """The true/false parser of every bool flag (with nargs="?", const=True a bare flag is true)."""
+    if s.lower() in ("1", "true", "yes", "y"):
+        return True
+    if s.lower() in ("0", "false", "no", "n"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {s!r}")
+
+
+def flag_type(hint):
+    """A field's type hint -> argparse type: int | None -> int; bool -> flag_bool; tuples and the like -> None."""
+    args = [a for a in typing.get_args(hint) if a is not type(None)]
+    base = args[0] if len(args) == 1 else hint
+    if base is bool:
+        return flag_bool
+    return base if base in (int, float, str) else None
+
+
+def field_help(cls) -> dict[str, str]:
+    """{field: its trailing comment} for a dataclass and its bases (the comments are the flags' help)."""
+    out = {}
+    for c in reversed(cls.__mro__[:-1]):
+        if dataclasses.is_dataclass(c):
+            out.update(re.findall(r"^    (\w+): [^#\n]*#\s*(.*)$", inspect.getsource(c), re.M))
+    return out
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The docstring as written; a bool flag shown as `--name` (it also takes true / false)."""
+
+    def _format_action_invocation(self, action):
+        return ", ".join(action.option_strings) if action.type is flag_bool else super()._format_action_invocation(action)
+
+    def _format_args(self, action, default_metavar):
+        return "[true|false]" if action.type is flag_bool else super()._format_args(action, default_metavar)
+
+
+def add_flags(p: argparse.ArgumentParser, cls, skip=(), default=argparse.SUPPRESS, note: str = "") -> list[str]:
+    """--name per field of cls that argparse can type (not in skip); -> the names added."""
+    hints, helps, names = typing.get_type_hints(cls), field_help(cls), []
+    for f in dataclasses.fields(cls):
+        typ = flag_type(hints[f.name])
+        if f.name in skip or typ is None:
+            continue
+        kw = dict(nargs="?", const=True) if typ is flag_bool else {}
+        text = helps.get(f.name, "") + (f" ({note})" if note else f" (default {f.default!r})")
+        p.add_argument(f"--{f.name}", type=typ, default=default, help=text.replace("%", "%%"), **kw)
+        names.append(f.name)
+    return names
+
+
+def parse(cls, argv=None, presets: dict | None = None, doc: str = "", preset_of=None, also=None, also_skip=()):
+    """Flags from the dataclass cls -> (cls instance, {flag: value} as given on the command line).
+
+    presets: {name: {field: value}}, each listing only what it changes from the fields' defaults (the paper's);
+    the preset (field `preset`, or preset_of(given) for an "auto" choice) fills the fields the command line did
+    not give, and says so. also: a second dataclass whose given flags come back in `given` only (lfm.py's model
+    flags, which default to the model preset's values)."""
+    p = argparse.ArgumentParser(description=doc.split("\n")[0], epilog="\n".join(doc.split("\n")[1:]),
+                                formatter_class=HelpFormatter)
+    names = add_flags(p, cls)
+    if also is not None:
+        add_flags(p, also, skip={*names, *also_skip}, note="model; default: the preset's value")
+    given = vars(p.parse_args(argv))
+    fill = {}
+    if presets:
+        name = preset_of(given) if preset_of else given.get("preset", getattr(cls, "preset"))
+        if name not in presets:
+            raise SystemExit(f"--preset {name}: expected one of {', '.join(presets)}")
+        fill = {k: v for k, v in presets[name].items() if k not in given}
+        changed = {k: v for k, v in fill.items() if v != getattr(cls, k, None)}
+        if changed and os.environ.get("RANK", "0") == "0":
+            print(f"preset {name}: " + ", ".join(f"{k} {getattr(cls, k)} -> {v}" for k, v in changed.items()))
+        fill["preset"] = name
+    try:
+        return cls(**{**{k: v for k, v in given.items() if k in names}, **fill}), given
+    except ValueError as e:
+        prog = Path(sys.argv[0]).name if cls.__module__ == "__main__" else cls.__module__.split(".")[-1] + ".py"
+        raise SystemExit(f"{prog}: {e}") from None
+
+
+# ----------------------------------------------------------------------------- device and precision
+def cpu_bf16_matmul() -> bool:
+    """Whether this CPU multiplies bf16 in hardware (AMX tiles or AVX-512 BF16); without either, oneDNN converts."""
+    probes = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")  # torch.cpu's own checks (private, hence getattr)
+    return any(getattr(torch.cpu, name, lambda: False)() for name in probes)
+
+
+def use_bf16(dtype: str, device: torch.device, paper_scale: bool) -> bool:
+    """--dtype auto | fp32 | bf16 (autocast) for lfm.py and csd.py. auto: bf16 on CUDA where supported, and on CPU
+    for the paper geometry where the CPU has bf16 matmuls (AMX: about 3.5x fp32 there, analysis/bench.py); fp32 for
+    the tiny models on CPU, where bf16 measured about 2x slower for lfm.py's policy (docs/MEASUREMENTS.md)."""
+    if dtype != "auto":
+        return dtype == "bf16"
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return paper_scale and cpu_bf16_matmul()
 
 
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
@@ -104,3 +218,35 @@ def make_loader(ds, sampler, workers: int, device) -> torch.utils.data.DataLoade
     if workers > 0:
         kw.update(prefetch_factor=4, persistent_workers=False)
     return torch.utils.data.DataLoader(ds, batch_sampler=sampler, **kw)
+
+
+# ----------------------------------------------------------------------------- schedule and checkpoints
+def lr_at(step: int, lr: float, min_lr: float, warmup_steps: int, total_steps: int, schedule: str = "cosine") -> float:
+    """Learning rate for the update with 0-based index `step`: linear warmup to lr, then constant, or cosine to
+    min_lr at the last step (total_steps - 1)."""
+    if step < warmup_steps:
+        return lr * (step + 1) / warmup_steps
+    if schedule == "constant":
+        return lr
+    progress = min(1.0, (step - warmup_steps) / max(1, total_steps - 1 - warmup_steps))
+    return min_lr + 0.5 * (lr - min_lr) * (1.0 + math.cos(math.pi * progress))
+
+
+@contextlib.contextmanager
+def atomic_dir(out: str | Path):
+    """with atomic_dir(out) as tmp: write a complete checkpoint into tmp; on success it replaces out in one rename
+    (the old copy is kept as .<name>.old until then), so a reader never sees half a checkpoint."""
+    out = Path(out)
+    tmp, old = out.with_name(f".{out.name}.tmp-{os.getpid()}"), out.with_name(f".{out.name}.old")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+    if out.exists():
+        out.rename(old)
+    tmp.rename(out)
+    shutil.rmtree(old, ignore_errors=True)

@@ -28,7 +28,7 @@ import pyarrow.parquet as pq
 import torch
 from tqdm import tqdm
 
-import data
+from xsvla import lerobot
 
 LABELS = ("top left", "top center", "top right", "middle left", "center", "middle right",
           "bottom left", "bottom center", "bottom right")  # row-major: rows top/middle/bottom, cols left/center/right
@@ -125,13 +125,13 @@ class OracleTeacher:
         self.noise, self.seed = noise, seed
         self.name = "oracle" if noise == 0 else f"oracle-noise{noise:g}-seed{seed}"
 
-    def annotate(self, ds: data.LeRobotDataset, indices: np.ndarray, image_key: str = "") -> list[dict]:
-        for k in (data.TARGET_CENTER_KEY, data.TARGET_VISIBLE_KEY):
+    def annotate(self, ds: lerobot.LeRobotDataset, indices: np.ndarray, image_key: str = "") -> list[dict]:
+        for k in (lerobot.TARGET_CENTER_KEY, lerobot.TARGET_VISIBLE_KEY):
             if k not in ds.features:
                 raise SystemExit(f"--teacher oracle: dataset {ds.root} has no '{k}' (recorded tabletop datasets "
                                  f"have it); use a VLM teacher, e.g. --teacher Qwen/Qwen3-VL-4B-Instruct")
-        xy = ds.column(data.TARGET_CENTER_KEY).reshape(len(ds), 2)[indices].astype(np.float64)
-        vis = ds.column(data.TARGET_VISIBLE_KEY).reshape(len(ds))[indices].astype(bool)
+        xy = ds.column(lerobot.TARGET_CENTER_KEY).reshape(len(ds), 2)[indices].astype(np.float64)
+        vis = ds.column(lerobot.TARGET_VISIBLE_KEY).reshape(len(ds))[indices].astype(bool)
         xy = np.clip(xy, 0, 1000)
         rng = np.random.default_rng(self.seed)
         corrupt = rng.random(len(indices)) < self.noise
@@ -168,7 +168,7 @@ class QwenTeacher:
         out = self.model.generate(**inputs, max_new_tokens=self.max_new_tokens, do_sample=False)
         return self.processor.batch_decode(out[:, inputs["input_ids"].shape[1]:], skip_special_tokens=True)
 
-    def annotate(self, ds: data.LeRobotDataset, indices: np.ndarray, image_key: str) -> list[dict]:
+    def annotate(self, ds: lerobot.LeRobotDataset, indices: np.ndarray, image_key: str) -> list[dict]:
         tasks, rows = ds.column("task_index"), []
         for s in tqdm(range(0, len(indices), self.batch_size), desc=f"teacher {self.name}", unit="batch"):
             idx = indices[s:s + self.batch_size]
@@ -251,7 +251,7 @@ class LabelStore:
 
     def load(self) -> "LabelStore":
         if self.path.exists():
-            for r in data.read_parquet(self.path).to_pylist():
+            for r in lerobot.read_parquet(self.path).to_pylist():
                 self.rows[(int(r["episode_index"]), int(r["frame_index"]))] = r
         return self
 
