@@ -66,13 +66,10 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from xsvla import augment
-from xsvla import backbone
 import data
-from xsvla import lerobot
-from sim import record
-from xsvla import runtime
 from model import count_params
+from sim import record
+from xsvla import augment, backbone, lerobot, runtime
 from xsvla.teacher import LABELS, LabelStore, flip_label, label_frames, make_teacher
 
 TRAIN_PROMPT = ("Identify the physical object that the instruction asks the robot to manipulate. "

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from xsvla.lerobot import ACTION_KEY, LIBERO_IMAGE_KEYS, STATE_KEY, DatasetError, LeRobotDataset
+from xsvla.lerobot import ACTION_KEY, DatasetError, LIBERO_IMAGE_KEYS, LeRobotDataset, STATE_KEY
 
 
 # ----------------------------------------------------------------------------- stats, normalisation

@@ -9,9 +9,8 @@ Implements Method §Stage 2 and App. A.2 of the paper, with the transfer of App.
           kl_warmup_steps (10,000 at paper scale), lambda_FM = 1.
 Everything (vision, language, expert, CVAE) trains end to end. At inference z = 0, so the
 held-out flow loss is logged with the posterior z, with z = 0 (the "z = 0 gap") and with a prior
-sample: a decoder that leans on z shows both gaps; a collapsed latent shows a KL near 0 and no prior
-gap, and may still show a z = 0 gap (z = 0 is not a norm its decoder saw in training: measured
-+11 % at KL 0.000 on the spatial100_aim4 XS-VLA run, EXPERIMENTS.md).
+sample (z_diagnostic): a decoder that leans on z shows both gaps; a collapsed latent shows a KL near 0
+and no prior gap, and may still show a z = 0 gap (z = 0 is not a norm its decoder saw in training).
 
     python lfm.py --init csd.ckpt                        # embedded default (tiny) -> lfm.ckpt/
     python lfm.py --init none --out lfm_only.ckpt        # "LFM only": vanilla backbone
@@ -27,14 +26,11 @@ Choices where the paper is silent (named, with their source):
   decay to min_lr at the last step (SmolVLA's recipe; paper preset lr 1e-4 -> 2.5e-6, 1,000
   warmup steps, weight decay 1e-10, batch 32 per process). lambda_FM = 1 (only the ratio
   to lambda_KL matters; model flag --lambda_fm). The final lambda_KL = 3e-3 is this repo's
-  choice from the z = 0 diagnostic (the paper gives only the warmup length): on 80 tabletop
-  demos (64 px, batch 16, KL summed over 32 latent dims) the held-out z = 0 flow loss exceeded
-  the posterior-z one by +149 % at 1e-4 and +56 % at 1e-3 after 800 steps (the decoder leans
-  on z), by <= 0.4 % at 3e-3 (KL 0.09-0.26 nats) and at 1e-2 (KL 0.01: collapsed).
+  choice from the z = 0 diagnostic (the paper gives only the warmup length): the smallest weight
+  of a sweep whose held-out z = 0 gap stayed under 1 % (docs/EXPERIMENTS.md has the sweep).
 - bf16 autocast: on CUDA, and on CPU for the paper geometry where the CPU has AMX or AVX-512
-  BF16 (runtime.cpu_bf16_matmul); the tiny preset measured about 2x slower in bf16 than fp32 on
-  the project's Intel CPU, so it trains in fp32 there (--dtype to force;
-  the rule is runtime.use_bf16, which csd.py shares).
+  BF16 (runtime.cpu_bf16_matmul); the tiny preset trains in fp32 on CPU, where bf16 is slower at
+  its size (--dtype to force; the rule is runtime.use_bf16, which csd.py shares).
 - the tiny preset keeps the paper's ratio of KL warmup to training length (10k / 160k = 1/16)
   and says so at start.
 - held-out diagnostics use the last `holdout_frac` of the episodes (data.split_episodes); the
@@ -48,8 +44,8 @@ Choices where the paper is silent (named, with their source):
 - `--batch_size` is per process; the effective batch is batch_size x world size.
 - `--z_dropout p` (not in the paper; 0 by default): in training, a fraction p of the samples gets z = 0 instead
   of its posterior sample, as classifier-free guidance drops its condition, so the deployment z = 0 is an input
-  the decoder has seen (the z = 0 gap above) and a latent that carries information need not be all of the answer.
-  Measured (EXPERIMENTS.md): at p = 0.5 the gap closes but the latent empties (0.009 nats against 3.4 at p = 0).
+  the decoder has seen (the z = 0 gap above) and a latent that carries information need not be all of the answer
+  (a study option; docs/EXPERIMENTS.md has what it did).
 - no image augmentation by default (SmolVLA's; the paper names none for stage 2). `--random_shift N`
   moves each training image by up to N px (augment.random_shift, DrQ's), a study flag.
 """
@@ -69,12 +65,10 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from xsvla import augment
 import data
-from xsvla import lerobot
-from sim import record
-from xsvla import runtime
 import model
+from sim import record
+from xsvla import augment, lerobot, runtime
 
 # ----------------------------------------------------------------------------- config
 PAPER_STEPS, PAPER_KL_WARMUP = 160_000, 10_000  # App. A.2
@@ -87,9 +81,8 @@ PRESETS = {  # training defaults per model preset; a flag overrides any of them
                   kl_weight=3e-3, kl_warmup_steps=PAPER_KL_WARMUP, eval_every=5000, eval_batches=8, save_every=10_000,
                   num_workers=4),
 }
-# Named training budgets (issue 7: "a named budget of at most 3 hours on this 2-core machine"): tiny preset only,
-# sized at 1.5 steps/s (batch 32, 1 thread + 1 loader worker), the low end measured alone: 1.5-2.5 steps/s with the
-# latent across sessions, 2.0 without it, 1.1-1.2 when an evaluation shared the CPU. `default` is the preset's own.
+# Named CPU budgets for the tiny preset: at most 1 h / 3 h on a 2-core CPU at 1.5 steps/s (batch 32, one thread and
+# one loader worker; docs/MEASUREMENTS.md). `default` is the preset's own.
 BUDGETS = {"default": {}, "1h": dict(steps=5000), "3h": dict(steps=16000)}
 SMOKE = dict(steps=4, batch_size=2, warmup_steps=2, eval_every=2, eval_batches=1, save_every=2, num_workers=0)
 
@@ -107,16 +100,16 @@ class TrainConfig:
     out: str = "lfm.ckpt"  # checkpoint folder (written atomically)
     metrics: str = ""  # metrics.jsonl path; "" = <out>.metrics.jsonl beside out (as csd.py), copied into each checkpoint
     budget: str = "default"  # named budget for the tiny preset on the 2-core CPU: default (3,000 steps) | 1h | 3h
-    steps: int | None = None  # optimiser steps in total (schedule length); None = the budget's, else the preset's
+    steps: int | None = None  # optimiser steps in total; None = the budget's, else the preset's (paper 160,000, App. A.2)
     stop_after: int = 0  # stop (and save) once this step is reached, as if interrupted; 0 = run to `steps`
-    batch_size: int | None = None  # per process; None = preset
-    lr: float | None = None  # peak learning rate; None = preset
-    min_lr: float | None = None  # learning rate at the last step (cosine floor); None = preset
-    warmup_steps: int | None = None  # linear lr warmup; None = preset
-    weight_decay: float | None = None  # AdamW weight decay; None = preset
+    batch_size: int | None = None  # per process; None = preset (32 [silent; SmolVLA])
+    lr: float | None = None  # peak learning rate; None = preset (paper 1e-4 [silent; SmolVLA]; tiny 3e-4)
+    min_lr: float | None = None  # lr at the last step (cosine floor); None = preset (paper 2.5e-6 [SmolVLA]; tiny 3e-5)
+    warmup_steps: int | None = None  # linear lr warmup; None = preset (paper 1,000 [SmolVLA]; tiny 100)
+    weight_decay: float | None = None  # AdamW weight decay; None = preset (paper 1e-10 [SmolVLA]; tiny 1e-2)
     grad_clip: float = 10.0  # max global grad norm (SmolVLA)
     random_shift: int = 0  # stage-2 image augmentation: random shift of up to N px per image (paper silent, SmolVLA 0)
-    kl_weight: float | None = None  # lambda_KL after warmup; None = preset
+    kl_weight: float | None = None  # lambda_KL after warmup; None = preset (3e-3 [silent; this repo's choice])
     kl_warmup_steps: int | None = None  # lambda_KL linear warmup; None = preset (paper 10,000; tiny steps/16)
     eval_every: int | None = None  # held-out z / z = 0 diagnostic interval; None = preset
     eval_batches: int | None = None  # held-out batches per diagnostic; None = preset
@@ -269,7 +262,7 @@ def load_checkpoint(out: Path, device):
     if ckpt is None:
         raise SystemExit(f"lfm.py: --resume: no training checkpoint in {out} (no {TRAIN_STATE}); "
                          f"start without --resume")
-    policy = model.XSVLA.from_pretrained(str(ckpt), device=str(device))
+    policy = model.load_policy(ckpt, device)
     state = torch.load(ckpt / TRAIN_STATE, map_location=device, weights_only=True)
     return policy, state
 
@@ -300,15 +293,14 @@ def z_diagnostic(policy, batches, n_batches: int, seed: int, autocast) -> dict:
             actions = b["actions"]  # (B, S, A)
             tau = model.sample_tau(actions.shape[0], policy.cfg, actions.device)  # (B,)
             eps = torch.randn_like(actions)
+            modes = ("posterior", "zero", "prior") if policy.cfg.use_latent else ("posterior",)
             with autocast():
-                _, m = policy(b, kl_weight=0.0, noise=eps, tau=tau)
-                _, m0 = policy(b, kl_weight=0.0, noise=eps, tau=tau, z_mode="zero") if policy.cfg.use_latent else (0, m)
-                _, mp = policy(b, kl_weight=0.0, noise=eps, tau=tau, z_mode="prior") if policy.cfg.use_latent else (0, m)
-                pred = policy.sample_actions(b, noise=eps).float()
-            keep = (~b["action_is_pad"]).unsqueeze(-1).float()  # (B, S, 1)
-            err = ((pred - actions) ** 2 * keep).sum() / (keep.sum() * actions.shape[-1]).clamp(min=1)
-            for k, v in (("flow_loss_z", m["flow_loss"]), ("flow_loss_z0", m0["flow_loss"]),
-                         ("flow_loss_zprior", mp["flow_loss"]), ("kl", m["kl"]), ("action_mse_z0", err)):
+                m = {mode: policy(b, eps=eps, tau=tau, z_mode=mode)[1] for mode in modes}  # paired: same tau, eps
+                pred = policy.sample_actions(b, eps=eps).float()
+            err = model.masked_mean((pred - actions) ** 2, ~b["action_is_pad"])
+            flow = {mode: m.get(mode, m["posterior"])["flow_loss"] for mode in ("posterior", "zero", "prior")}
+            for k, v in (("flow_loss_z", flow["posterior"]), ("flow_loss_z0", flow["zero"]),
+                         ("flow_loss_zprior", flow["prior"]), ("kl", m["posterior"]["kl"]), ("action_mse_z0", err)):
                 out[k] += float(v) / n_batches
     out["z0_gap"] = out["flow_loss_z0"] / max(out["flow_loss_z"], 1e-12) - 1.0
     out["zprior_gap"] = out["flow_loss_zprior"] / max(out["flow_loss_z"], 1e-12) - 1.0

@@ -1,7 +1,7 @@
 """XS-VLA policy: truncated SmolVLM backbone, CVAE latent intent, latent flow-matching action expert.
 
 Implements the paper's Method §Stage 2 and App. A.1 "Transfer" / App. A.2 (each value with its section below):
-  backbone   SmolVLMForConditionalGeneration (transformers; loaded by backbone.py from a hub id, a folder or a
+  backbone   SmolVLMForConditionalGeneration (transformers; loaded by xsvla/backbone.py from a hub id, a folder or a
              tiny geometry), text model cut to its first `num_vlm_layers` layers (`truncate_text_layers`), LM head
              discarded; `load_csd_backbone` copies a stage-1 checkpoint.
   CVAE       q(z | A, c): [CLS] + detached state + detached chunk -> d_model 256, sinusoidal positions,
@@ -50,11 +50,8 @@ Shape letters: B batch, N cameras, S chunk (suffix tokens), P prefix tokens, L i
 E expert width, A action_dim, Z latent_dim, Hq/Hk query/key-value heads, hd head dim.
 Run: `python -m pytest tests/test_model.py`, `python -m analysis.bench --preset tiny`.
 """
-import argparse
 import json
 import math
-import os
-import shutil
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import NamedTuple
@@ -190,6 +187,12 @@ def integrate(field, x0, num_steps: int, method: str = "euler"):
         else:  # midpoint
             x = x + dt * field(x + 0.5 * dt * field(x, tau), tau + 0.5 * dt)
     return x
+
+
+def masked_mean(x, keep):
+    """Mean of x (B, S, A) over the steps where keep (B, S) is true (padded steps past an episode's end are not)."""
+    w = keep[..., None].to(x.dtype)  # (B, S, 1)
+    return (x * w).sum() / (w.sum() * x.shape[-1]).clamp(min=1)
 
 
 def kl_divergence(mu, logvar):
@@ -381,59 +384,58 @@ class XSVLA(nn.Module):
         with torch.autocast(h.device.type, enabled=False):  # action head in fp32
             return self.action_out(h.float())
 
-    def forward(self, batch: dict, kl_weight: float | torch.Tensor = 0.0, noise=None, tau=None,
-                z_mode: str = "posterior"):
-        """-> (loss, metrics). z_mode: "posterior" (training), "zero" (z = 0, the deployment latent) or "prior"
-        (z ~ N(0, I): a diagnostic -- a collapsed decoder trained on posterior samples has only ever seen z with
-        norm near sqrt(latent_dim), never near 0, so "prior" separates that typical-set effect from information).
-        In training mode cfg.z_dropout zeroes the posterior z of that fraction of samples (the KL still covers all)."""
-        actions, is_pad = batch["actions"], batch["action_is_pad"]  # (B, S, A), (B, S)
-        B = actions.shape[0]
-        mu = kl = None
-        z = None
-        if self.cfg.use_latent and z_mode == "posterior":
-            mu, logvar = self.cvae(batch["state"], actions, is_pad)
-            z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)
-            kl = kl_divergence(mu, logvar)
-            if self.training and self.cfg.z_dropout > 0:  # condition dropout, as classifier-free guidance trains
-                z = z.masked_fill(torch.rand(B, 1, device=z.device) < self.cfg.z_dropout, 0.0)
-        elif self.cfg.use_latent and z_mode == "zero":
-            z = actions.new_zeros(B, self.cfg.latent_dim)
-        elif self.cfg.use_latent and z_mode == "prior":
-            z = torch.randn(B, self.cfg.latent_dim, device=actions.device, dtype=actions.dtype)
-        elif z_mode not in ("posterior", "zero", "prior"):
-            raise ValueError(f"z_mode must be 'posterior', 'zero' or 'prior', got {z_mode!r}")
-        noise = torch.randn_like(actions) if noise is None else noise
-        tau = sample_tau(B, self.cfg, actions.device) if tau is None else tau
-        x_tau, u = interpolate(noise, actions, tau)
-        v = self.velocity(self.encode_prefix(batch, z), x_tau, tau)
-        keep = (~is_pad)[..., None].float()  # (B, S, 1)
-        err = F.huber_loss(v, u.float(), reduction="none", delta=self.cfg.huber_delta) * keep
-        flow = err.sum() / (keep.sum() * actions.shape[-1]).clamp(min=1)
-        kl = flow.new_zeros(()) if kl is None else kl
-        loss = self.cfg.lambda_fm * flow + kl_weight * kl
-        metrics = {"loss": loss.detach(), "flow_loss": flow.detach(), "kl": kl.detach()}
+    def forward(self, batch: dict, kl_weight: float | torch.Tensor = 0.0, eps=None, tau=None, z_mode: str = "posterior"):
+        """L = lambda_FM * Huber(v_theta(A_tau, o, z, tau) - u) + lambda_KL * KL(q(z | A, c) || N(0, I))  (§Stage 2)
+        -> (loss, metrics). eps and tau are drawn here unless given (paired diagnostics pass both)."""
+        A, pad = batch["actions"], batch["action_is_pad"]  # (B, S, A), (B, S)
+        z, mu, logvar = self.latent(batch, z_mode)  # (B, Z) | None
+        eps = torch.randn_like(A) if eps is None else eps
+        tau = sample_tau(len(A), self.cfg, A.device) if tau is None else tau  # (B,)
+        A_tau, u = interpolate(eps, A, tau)  # (1 - tau) eps + tau A,  A - eps
+        v = self.velocity(self.encode_prefix(batch, z), A_tau, tau)
+        l_fm = masked_mean(F.huber_loss(v, u.float(), reduction="none", delta=self.cfg.huber_delta), ~pad)
+        l_kl = kl_divergence(mu, logvar) if mu is not None else l_fm.new_zeros(())
+        loss = self.cfg.lambda_fm * l_fm + kl_weight * l_kl
+        metrics = {"loss": loss.detach(), "flow_loss": l_fm.detach(), "kl": l_kl.detach()}
         if mu is not None:
             metrics["mu"] = mu.detach()
         return loss, metrics
 
+    def latent(self, batch: dict, z_mode: str):
+        """z for the prefix -> (z, mu, logvar); None where the policy has no latent (use_latent=False) and mu, logvar
+        None outside "posterior". z_mode: "posterior" (training: z = mu + sigma * eps', the reparameterisation),
+        "zero" (z = 0, the deployment latent) or "prior" (z ~ N(0, I): a diagnostic -- a collapsed decoder trained on
+        posterior samples has only seen z with norm near sqrt(latent_dim), never near 0, so "prior" separates that
+        typical-set effect from information). In training, cfg.z_dropout (a study option, 0 by default) zeroes
+        the posterior z of that fraction of samples, as classifier-free guidance drops its condition."""
+        if z_mode not in ("posterior", "zero", "prior"):
+            raise ValueError(f"z_mode must be 'posterior', 'zero' or 'prior', got {z_mode!r}")
+        if not self.cfg.use_latent:
+            return None, None, None
+        A = batch["actions"]
+        if z_mode == "zero":
+            return A.new_zeros(len(A), self.cfg.latent_dim), None, None
+        if z_mode == "prior":
+            return torch.randn(len(A), self.cfg.latent_dim, device=A.device, dtype=A.dtype), None, None
+        mu, logvar = self.cvae(batch["state"], A, batch["action_is_pad"])
+        z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)
+        if self.training and self.cfg.z_dropout > 0:
+            z = z.masked_fill(torch.rand(len(A), 1, device=z.device) < self.cfg.z_dropout, 0.0)
+        return z, mu, logvar
+
     @torch.no_grad()
-    def sample_actions(self, batch: dict, noise=None, num_steps: int | None = None, cache_prefix: bool = True,
-                       z=None):
-        """Deployment: CVAE bypassed, z = 0 (§Stage 2); prefix encoded once (cache_prefix) and Euler from tau = 0
-        to 1. `z` (B, latent_dim) replaces the zeros for analysis only (sim_eval.py --latent prior)."""
-        B = batch["state"].shape[0]
-        dev = batch["state"].device
+    def sample_actions(self, batch: dict, eps=None, num_steps: int | None = None, z=None):
+        """Deployment (§Stage 2): CVAE bypassed, z = 0; prefix K/V computed once; Euler from tau = 0 (noise) to 1.
+        eps (B, S, A) is the starting noise (drawn here unless given); z (B, Z) replaces the zeros for analysis."""
+        B, dev = len(batch["state"]), batch["state"].device
         if z is not None and not self.cfg.use_latent:
             raise ValueError("sample_actions: z given to a policy with use_latent=False (no z token)")
         if self.cfg.use_latent and z is None:
             z = torch.zeros(B, self.cfg.latent_dim, device=dev)
-        x0 = torch.randn(B, self.cfg.chunk_size, self.cfg.action_dim, device=dev) if noise is None else noise
-        prefix = self.encode_prefix(batch, z) if cache_prefix else None
-
-        def field(x, tau):  # without the cache, the prefix is recomputed at every evaluation (test reference)
-            return self.velocity(prefix if cache_prefix else self.encode_prefix(batch, z), x, tau)
-        return integrate(field, x0.float(), num_steps or self.cfg.num_steps, self.cfg.integrator)
+        eps = torch.randn(B, self.cfg.chunk_size, self.cfg.action_dim, device=dev) if eps is None else eps
+        prefix = self.encode_prefix(batch, z)
+        return integrate(lambda A_tau, tau: self.velocity(prefix, A_tau, tau), eps.float(),
+                         num_steps or self.cfg.num_steps, self.cfg.integrator)
 
     def encode_latent(self, batch: dict):
         """CVAE posterior (mu, logvar) (B, Z) for analysis."""
@@ -443,29 +445,22 @@ class XSVLA(nn.Module):
 
     # -- checkpoints (Hugging Face layout)
     def save_pretrained(self, out_dir, stats: dict | None = None, train_config: dict | None = None):
-        """config.json (XSVLAConfig + VLM config + train config), model.safetensors, stats.json, processor files.
-        Written to a temporary folder and renamed, so an interrupted save never leaves a half checkpoint."""
+        """config.json (XSVLAConfig + VLM config + train config), model.safetensors, stats.json, processor files,
+        into out_dir (lfm.py writes it inside runtime.atomic_dir, so a cut save never leaves half a checkpoint)."""
         out = Path(out_dir)
         stats = self.stats if stats is None else stats
         if stats is not None:
             check_stats(stats, self.cfg)
-        tmp, old = out.with_name(f".tmp_{out.name}"), out.with_name(f".old_{out.name}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
+        out.mkdir(parents=True, exist_ok=True)
         meta = {"xsvla": self.cfg.to_dict(), "vlm_config": self.vlm_config.to_dict(),
                 "train_config": train_config or {}}
-        (tmp / "config.json").write_text(json.dumps(meta, indent=2, default=str))
-        save_file({k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}, tmp / "model.safetensors")
+        (out / "config.json").write_text(json.dumps(meta, indent=2, default=str))
+        save_file({k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}, out / "model.safetensors")
         if stats is not None:
             plain = {k: {s: torch.as_tensor(v).tolist() for s, v in d.items()} for k, d in stats.items()}
-            (tmp / "stats.json").write_text(json.dumps(plain, indent=1))
+            (out / "stats.json").write_text(json.dumps(plain, indent=1))
         if self.processor is not None:
-            self.processor.save_pretrained(tmp)
-        if out.exists():
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
+            self.processor.save_pretrained(out)
 
     @classmethod
     def from_pretrained(cls, ckpt_dir, device="cpu") -> "XSVLA":
@@ -483,6 +478,25 @@ class XSVLA(nn.Module):
             policy.stats = json.loads((ckpt / "stats.json").read_text())
             check_stats(policy.stats, cfg)
         return policy.to(device)
+
+
+def load_policy(path, device="cpu", want: dict | None = None) -> XSVLA:
+    """The one policy loader: XSVLA.from_pretrained with the checks that turn a wrong folder into one clear message
+    (no checkpoint, not loadable, config fields other than `want`, no normalisation stats for state and action)."""
+    if not (Path(path) / "config.json").is_file():
+        raise SystemExit(f"--ckpt {path}: no checkpoint there (expected a folder with config.json written by "
+                         f"`python lfm.py`)")
+    try:
+        policy = XSVLA.from_pretrained(path, device=str(device))
+    except Exception as e:
+        raise SystemExit(f"--ckpt {path}: cannot load as an XS-VLA checkpoint ({type(e).__name__}: {e})")
+    bad = {k: getattr(policy.cfg, k) for k, v in (want or {}).items() if getattr(policy.cfg, k) != v}
+    if bad:
+        raise SystemExit(f"--ckpt {path}: incompatible ({bad}; expected {want})")
+    missing = [k for k in ("state", "action") if not any(n.endswith(k) for n in policy.stats or {})]
+    if missing:
+        raise SystemExit(f"--ckpt {path}: no normalisation stats for {missing} in the checkpoint (stats.json)")
+    return policy
 
 
 def check_stats(stats: dict, cfg: XSVLAConfig):

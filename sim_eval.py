@@ -32,7 +32,7 @@ Protocol (choices where the paper is silent, with their source):
   rebuilt. An exception inside the policy is a bug and stops the run.
 - Failure reasons: tabletop env.failure_reason() ("wrong_object", "nothing_grasped", "dropped", "other");
   LIBERO has no such analysis: "timeout".
-- Approach (tabletop only; issue 7's grounding question): per episode env.approach() -- which object the gripper
+- Approach (tabletop only; grounding question): per episode env.approach() -- which object the gripper
   reached first ("target" = the first sub-task's object, "other", "none") and its closest approach to the target
   in cm; for pick tasks how far the grasp of that object got (tabletop.GRASP_STAGES: far / over / closed /
   pinched / lifted), whether it let go of a pinched object before lifting it ("let_go"), the lowest eef height
@@ -82,13 +82,11 @@ from tqdm import tqdm
 
 import data
 import model
-from xsvla import lerobot
-from sim import expert
-from xsvla import runtime
-from sim import tabletop
+from sim import expert, tabletop
 from sim.libero_env import LIBERO_STEP_LIMITS, LiberoEnv, import_libero, libero_task_names
 from sim.results_format import EPISODE_OPTIONAL, EPISODE_SCHEMA, approach_summary, format_table, validate_results, wilson
 from sim.video import EpisodeVideo, contact_sheet
+from xsvla import lerobot, runtime
 
 POLICIES = ("model", "expert", "random")
 
@@ -192,22 +190,11 @@ class ExpertPolicy(BlindPolicy):
 
 
 def load_checkpoint(path: str, device: str):
-    """XSVLA.from_pretrained with the checks that turn a wrong checkpoint into one clear message."""
+    """model.load_policy, for the simulators' 8-D state, 7-D action and two cameras."""
     if not (Path(path) / "config.json").is_file():
         raise SystemExit(f"--ckpt {path}: no checkpoint there (expected a folder with config.json written by "
                          f"`python lfm.py`); train one or pass --policy expert|random")
-    try:
-        policy = model.XSVLA.from_pretrained(path, device=device)
-    except Exception as e:
-        raise SystemExit(f"--ckpt {path}: cannot load as an XS-VLA checkpoint ({type(e).__name__}: {e})")
-    want = {"state_dim": 8, "action_dim": 7, "num_cameras": 2}
-    bad = {k: getattr(policy.cfg, k) for k, v in want.items() if getattr(policy.cfg, k) != v}
-    if bad:
-        raise SystemExit(f"--ckpt {path}: incompatible with the simulators ({bad}; expected {want})")
-    missing = [k for k in (lerobot.STATE_KEY, lerobot.ACTION_KEY) if k not in (policy.stats or {})]
-    if missing:
-        raise SystemExit(f"--ckpt {path}: no normalisation stats for {missing} in the checkpoint")
-    return policy
+    return model.load_policy(path, device, want={"state_dim": 8, "action_dim": 7, "num_cameras": 2})
 
 
 class ModelPolicy:
@@ -248,7 +235,7 @@ class ModelPolicy:
             noise = torch.randn((1, self.cfg.chunk_size, self.cfg.action_dim), generator=self.gen)
             z = torch.randn((1, self.cfg.latent_dim), generator=self.gen).to(self.device) \
                 if self.latent == "prior" else None  # None: the paper's z = 0
-            chunk = self.policy.sample_actions(self.batch(obs), noise=noise.to(self.device),
+            chunk = self.policy.sample_actions(self.batch(obs), eps=noise.to(self.device),
                                                num_steps=self.num_steps, z=z)  # (1, chunk, action_dim)
             chunk = self.norm.unnormalize(lerobot.ACTION_KEY, chunk[0].float().cpu()).clamp(-1.0, 1.0)
             if self.binary_gripper:  # a command between -1 and 1 half-opens the fingers; its sign decides instead
@@ -494,7 +481,7 @@ def distributed() -> tuple[int, int]:
     return torch.distributed.get_rank(), world
 
 
-def evaluate(cfg: EvalConfig) -> list[dict]:
+def run_episodes(cfg: EvalConfig) -> list[dict]:
     """All episodes of the run: sharded over torchrun ranks, each shard over local workers, gathered everywhere."""
     rank, world = distributed()
     mine = run_local(cfg, make_jobs(cfg)[rank::world], desc=f"eval[{rank}/{world}]" if world > 1 else "eval")
@@ -547,7 +534,7 @@ def main(argv: list[str] | None = None) -> dict | None:
     if any(s in LIBERO_STEP_LIMITS for s in expand_suites(cfg.suite)):
         import_libero()
     t0 = time.perf_counter()
-    results = evaluate(cfg)
+    results = run_episodes(cfg)
     wall = time.perf_counter() - t0
     rank, world = distributed()
     if world > 1:

@@ -1,4 +1,4 @@
-"""Speed and memory of the XS-VLA policy (issue 3, "Performance"): parameters, one action chunk, one train step.
+"""Speed and memory of the XS-VLA policy: parameters, one action chunk, one train step.
 
 chunk_latency_s: one chunk at batch 1 -- prefix encoded once plus all `num_steps` Euler steps of the expert -- in
 fp32, under bf16 autocast, and with the weights cast to bf16 once ("bf16_weights", the deployment form; the
@@ -86,7 +86,7 @@ def cpu_name() -> str:
 
 def chunk_bf16(policy, batch: dict, noise, device):
     with torch.autocast(device.type, dtype=torch.bfloat16):  # casts inputs to match the bf16 weights
-        return policy.sample_actions(batch, noise=noise)
+        return policy.sample_actions(batch, eps=noise)
 
 
 def matmul_tflops(device) -> dict:
@@ -150,7 +150,7 @@ def main():
     for precision in ("fp32", "bf16"):
         def chunk():
             with autocast(precision, device):
-                return policy.sample_actions(one, noise=noise)
+                return policy.sample_actions(one, eps=noise)
         latency[precision] = round(timed(chunk, bc.repeats, device), 4)
         print(f"chunk latency {precision}: {latency[precision]:.4f} s ({policy.cfg.num_steps} Euler steps)")
     train = {}

@@ -33,10 +33,10 @@ import torch
 from tqdm import tqdm
 
 from analysis.csd_report import baseline_label, run_md
-from csd import (LABELS, CSDConfig, load_student, manifest_row, natural_manifest, parse_config, parse_label, predict,
-                 prepare_labels, score, tiny_corpus)
 from xsvla import lerobot, runtime
 from xsvla.teacher import quantize
+from csd import (LABELS, CSDConfig, load_student, manifest_row, natural_manifest, parse_config, parse_label, predict,
+                 prepare_labels, score, tiny_corpus)
 
 
 @dataclass

@@ -138,20 +138,13 @@ def csd_summary_md(csd: list[tuple[Path, dict]], link) -> list[str]:
                  rows)
 
 
-def csd_md(csd: list[tuple[Path, dict]], link, detail=lambda path, res: True) -> list[str]:
-    """Every checkpoint's headline row, then the full App. B tables of those `detail` picks (README: fewer)."""
+def csd_md(csd: list[tuple[Path, dict]], link) -> list[str]:
+    """Every checkpoint's headline row, then its full App. B tables."""
     if not csd:
         return ["CSD diagnostics: not run (`python -m analysis.csd_eval --ckpt csd.ckpt --eval_out results/csd/default`)", ""]
     out = ["Paper: App. B, Qwen3-VL-4B labels on LIBERO episodes 80-99, SmolVLM2-256M after 10,000 CSD steps.", "",
            *csd_summary_md(csd, link)]
-    shown = sum(bool(detail(path, res)) for path, res in csd)
-    if shown < len(csd):
-        out += [f"Full tables below for {shown} of the {len(csd)} checkpoints; every "
-                f"checkpoint's, with its confusion matrices: {link(csd[0][0].parents[2] / 'RESULTS.md')} (and each run's "
-                "own results.md).", ""]
     for path, res in csd:
-        if not detail(path, res):
-            continue
         where = f"{link(path)}; {res.get('dataset', '?')}; teacher {res.get('teacher', '?')}"
         out += [f"#### `{res['checkpoint']}` ({where})", ""]
         for name, m in res["manifests"].items():
@@ -159,13 +152,6 @@ def csd_md(csd: list[tuple[Path, dict]], link, detail=lambda path, res: True) ->
             png = path.parent / f"confusion_{name}.png"
             out += [f"![confusion matrix, {name} manifest]({link(png)})", ""] if png.is_file() else []
     return out
-
-
-def readme_detail(csd: list[tuple[Path, dict]]):
-    """The README's full CSD tables: results/csd/default (the README pipeline's) and the best natural micro."""
-    natural = lambda res: res["manifests"].get("natural", {}).get("model", {}).get("micro", -1.0)
-    best = max(csd, key=lambda pr: natural(pr[1]))[0] if csd else None
-    return lambda path, res: path.parent.name == "default" or path == best
 
 
 def run_md(res: dict) -> str:

@@ -1,9 +1,9 @@
 """Does the policy hold the grasps it was trained on? Its gripper command on the demonstrations' own frames.
 
-Issue 7's closed-loop rollouts show policies that pinch the named cube and then command the gripper open before
+Closed-loop rollouts show policies that pinch the named cube and then command the gripper open before
 lifting it ("let go first" in sim_eval.py's grasp table). This asks whether that is a misfit of the demonstrated
 grasps or a reaction to states the demonstrations never show. Method (numbered as it runs):
-  1. The policy (model.XSVLA.from_pretrained) and a tabletop-format LeRobot dataset; every frame is built exactly
+  1. The policy (model.load_policy) and a tabletop-format LeRobot dataset; every frame is built exactly
      as lfm.py trains on it (data.ChunkDataset with the checkpoint's stats and image size).
   2. Phases around each episode's first grasp, from the recorded gripper command (+1 closes, -1 opens) and the
      eef height (state[2]), by `grasp_phases`: "before" = the 5 frames before the first close command; "dwell" =
@@ -78,9 +78,7 @@ def perturb(state: torch.Tensor, norm: data.Normalizer, dz: float, fingers: floa
 
 
 def probe(cfg: ProbeConfig) -> dict:
-    if not (Path(cfg.ckpt) / "config.json").is_file():
-        raise SystemExit(f"--ckpt {cfg.ckpt}: no checkpoint there (a folder with config.json written by lfm.py)")
-    policy = model.XSVLA.from_pretrained(cfg.ckpt).eval()  # 1.
+    policy = model.load_policy(cfg.ckpt).eval()  # 1.
     ds = lerobot.LeRobotDataset(cfg.dataset, required_features=[lerobot.STATE_KEY, lerobot.ACTION_KEY])
     chunks = data.ChunkDataset(ds, policy.cfg.chunk_size, stats=policy.stats, image_size=policy.cfg.image_size)
     norm = data.Normalizer(policy.stats)
@@ -100,7 +98,7 @@ def probe(cfg: ProbeConfig) -> dict:
             tokens, mask = policy.tokenize(list(items["task"]))
             noise = torch.randn((len(part), policy.cfg.chunk_size, policy.cfg.action_dim), generator=gen)
             chunk = policy.sample_actions({"images": items["images"], "state": state, "lang_tokens": tokens,
-                                           "lang_mask": mask}, noise=noise)  # (B, chunk, action_dim)
+                                           "lang_mask": mask}, eps=noise)  # (B, chunk, action_dim)
             opens += (norm.unnormalize(lerobot.ACTION_KEY, chunk[:, 0].float())[:, -1] < 0).tolist()
     res = {"checkpoint": cfg.ckpt, "dataset": cfg.dataset, "dz": cfg.dz, "fingers": cfg.fingers, "seed": cfg.seed}
     for ph in PHASES:

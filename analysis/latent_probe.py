@@ -1,12 +1,12 @@
 """Does the CVAE latent of Latent Flow Matching organise the demonstrators? A linear probe and a 2-D projection.
 
-What the paper does not measure (issue 7): the embedded demonstrations come from three scripted operators
+What the paper does not measure: the embedded demonstrations come from three scripted operators
 (tabletop.EXPERT_STYLES: left_low_fast, right_mid, top_high_slow; each episode's style is in the episodes
 metadata, `operator_style`). If the posterior q(z | A, c) encodes "how to move", its means mu should tell the
 operators apart. This script measures that on episodes the policy never trained on.
 
 Method (numbered as it runs):
-  1. The policy is loaded with model.XSVLA.from_pretrained; a checkpoint trained with --no_latent has no CVAE
+  1. The policy is loaded with model.load_policy; a checkpoint trained with --no_latent has no CVAE
      and stops with one message. State and action chunks are normalised with the checkpoint's own stats
      (policy.stats, keyed by feature name), as lfm.py trained it; the state/action keys, the dataset (unless
      --dataset is given) and holdout_frac come from the checkpoint's train_config.
@@ -61,9 +61,9 @@ import torch
 from tqdm import tqdm
 
 import data
-from xsvla import lerobot, runtime
-from sim import record
 import model
+from sim import record
+from xsvla import lerobot, runtime
 
 STYLE_COLOURS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14), (23, 190, 207)]
 
@@ -102,10 +102,7 @@ def load_policy(ckpt: str) -> tuple[model.XSVLA, dict]:
     if not meta["xsvla"].get("use_latent", True):
         raise SystemExit(f"latent_probe.py: --ckpt {ckpt}: use_latent=False (trained with --no_latent): "
                          f"it has no CVAE, so there is no latent to probe")
-    policy = model.XSVLA.from_pretrained(ckpt, device="cpu").eval()
-    if not policy.stats:
-        raise SystemExit(f"latent_probe.py: --ckpt {ckpt}: no stats.json, so state and actions cannot be "
-                         f"normalised as in training")
+    policy = model.load_policy(ckpt).eval()
     return policy, meta.get("train_config") or {}
 
 

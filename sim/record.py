@@ -42,9 +42,9 @@ from tqdm import tqdm
 
 from sim import expert, tabletop
 from sim.tabletop import EXPERT_STYLES
+from xsvla import runtime
 from xsvla.lerobot import (ACTION_KEY, FPS, INDEX_KEYS, LIBERO_IMAGE_KEYS, STATE_KEY, TARGET_CENTER_KEY,
                            TARGET_VISIBLE_KEY, DatasetWriter, encode_png)
-from xsvla import runtime
 
 DEFAULT_DATASET = "demos/tabletop"  # relative to the current dir; the embedded dataset (gitignored)
 DEFAULT_EPISODES_PER_TASK = 10

@@ -1,8 +1,8 @@
 """A random LeRobot-format dataset for the training tests (no simulator needed)."""
 import numpy as np
 
-from xsvla import lerobot
 from sim import record
+from xsvla import lerobot
 
 
 def write_random_dataset(root, n_episodes: int, frames: int, tasks: list[str], styles=None, size: int = 32) -> str:

@@ -27,7 +27,6 @@ def test_photometric_jitter_changes_colours_not_geometry():
         assert ys.min() >= 9 and ys.max() <= 30 and xs.min() >= 39 and xs.max() <= 56
 
 
-
 def test_random_shift_moves_each_image_within_pad_and_repeats_under_a_seed():
     S, pad = 16, 3
     imgs = torch.zeros(4, 2, 3, S, S)

@@ -14,9 +14,8 @@ import torch
 
 import csd
 from analysis import csd_eval
-from xsvla import lerobot
 from sim import record
-from xsvla import runtime, teacher
+from xsvla import backbone, lerobot, runtime, teacher
 
 
 # ----------------------------------------------------------------------------- fixtures
@@ -49,7 +48,6 @@ def tiny_ds(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def student():
-    from xsvla import backbone
     return backbone.load_vlm("tiny", extra_corpus=[csd.TRAIN_PROMPT])
 
 
@@ -310,7 +308,6 @@ def test_two_steps_then_resume_matches_four_straight(tiny_ds, trained, tmp_path)
     ckpt = trained
     assert (ckpt / "config.json").exists() and (ckpt / "model.safetensors").exists()
     assert json.loads((ckpt / "csd_config.json").read_text())["step"] == 4
-    from xsvla import backbone
     vlm, proc = backbone.load_vlm(str(ckpt))  # Hugging Face layout: loads back with from_pretrained
     assert proc.tokenizer("center")["input_ids"]
     with pytest.raises(SystemExit):

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 import data
-from xsvla import lerobot
 from sim import record
+from xsvla import lerobot
 
 SIZE = 16
 LENGTHS = (5, 7, 4)

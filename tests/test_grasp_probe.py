@@ -6,10 +6,11 @@ import pytest
 import torch
 
 import data
-from xsvla import lerobot
-from analysis import grasp_probe
 import lfm
 from synthetic import write_random_dataset
+from analysis import grasp_probe
+from sim import record
+from xsvla import lerobot
 
 
 def test_phases_follow_the_recorded_gripper_and_height():
@@ -46,7 +47,6 @@ def test_probe_counts_every_phase_frame_and_repeats(tmp_path):
 
 
 def test_handover_counts_the_grasps_the_policy_takes_over(tmp_path):
-    from sim import record
     ds = str(record.record(str(tmp_path / "demos"), suite="tabletop_spatial", episodes_per_task=1, workers=0,
                            image_size=16))
     lfm.main(["--smoke", "--dataset", ds, "--out", str(tmp_path / "p.ckpt"), "--threads", "1", "--no_latent"])

@@ -10,11 +10,11 @@ import torch
 from PIL import Image
 
 import data
-from xsvla import lerobot
-from analysis import latent_probe as lp
 import lfm
 import model
 from synthetic import write_random_dataset
+from analysis import latent_probe as lp
+from xsvla import lerobot
 
 STYLES = ("left_low_fast", "right_mid", "top_high_slow")
 TASKS = ["pick up the red cube and place it on the plate", "put the blue cylinder in the bowl"]

@@ -11,12 +11,11 @@ import pytest
 import torch
 
 import data
-from xsvla import lerobot
-from xsvla import runtime
 import lfm
-from xsvla import backbone
 import model
 from synthetic import write_random_dataset
+from analysis import bench
+from xsvla import backbone, lerobot, runtime
 
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = ["pick up the red cube and place it on the plate", "put the blue cylinder in the bowl"]
@@ -77,7 +76,6 @@ def test_named_budgets_set_steps_and_the_kl_warmup():
 
 
 def test_bool_flags_parse_as_in_csd_and_bench():
-    from analysis import bench
     assert lfm.parse_args(["--no_latent"])[0].no_latent is True
     assert lfm.parse_args(["--no_latent", "false"])[0].no_latent is False
     assert bench.parse_args(["--train"]).train is True and bench.parse_args(["--train", "0"]).train is False

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-from xsvla import backbone
 import model as M
+from xsvla import backbone
 
 TINY_TOKENIZER_SHA256 = "57ad23fe3126d2076ff222632e9eb99737ec1c2cc8aedae5b375643d7437b559"  # tokenizers 0.23.3
 SMALL = dict(image_size=64, chunk_size=8, n_action_steps=4, latent_dim=8, cvae_layers=1, cvae_ff=256)
@@ -78,10 +78,10 @@ def test_inference_bypasses_cvae_and_uses_z_zero(policy):
 
 def test_sample_actions_z_defaults_to_zero_and_is_used(policy):
     batch, noise = make_batch(policy), torch.randn(2, policy.cfg.chunk_size, policy.cfg.action_dim)
-    default = policy.sample_actions(batch, noise=noise, num_steps=2)
+    default = policy.sample_actions(batch, eps=noise, num_steps=2)
     zeros = torch.zeros(2, policy.cfg.latent_dim)
-    assert torch.equal(default, policy.sample_actions(batch, noise=noise, num_steps=2, z=zeros))
-    other = policy.sample_actions(batch, noise=noise, num_steps=2, z=torch.randn(2, policy.cfg.latent_dim) * 3)
+    assert torch.equal(default, policy.sample_actions(batch, eps=noise, num_steps=2, z=zeros))
+    other = policy.sample_actions(batch, eps=noise, num_steps=2, z=torch.randn(2, policy.cfg.latent_dim) * 3)
     assert not torch.allclose(default, other)  # the z token reaches the expert
     blind = M.XSVLA(M.XSVLAConfig.preset("tiny", use_latent=False, **SMALL))
     with pytest.raises(ValueError, match="use_latent=False"):
@@ -92,7 +92,7 @@ def test_z_dropout_feeds_z_zero_in_training_only():
     torch.manual_seed(0)
     policy = M.XSVLA(M.XSVLAConfig.preset("tiny", z_dropout=1.0, **SMALL))
     batch, noise, tau = make_batch(policy), torch.randn(2, policy.cfg.chunk_size, policy.cfg.action_dim), torch.rand(2)
-    flow = lambda mode: policy(batch, noise=noise, tau=tau, z_mode=mode)[1]["flow_loss"]
+    flow = lambda mode: policy(batch, eps=noise, tau=tau, z_mode=mode)[1]["flow_loss"]
     policy.train()
     dropped, zero = flow("posterior"), flow("zero")
     assert torch.equal(dropped, zero)  # every sample's z replaced by 0
@@ -107,10 +107,12 @@ def test_z_dropout_feeds_z_zero_in_training_only():
 
 def test_cached_prefix_equals_recomputed_prefix(policy):
     batch, noise = make_batch(policy), torch.randn(2, policy.cfg.chunk_size, policy.cfg.action_dim)
-    cached = policy.sample_actions(batch, noise=noise)
-    recomputed = policy.sample_actions(batch, noise=noise, cache_prefix=False)
+    cached = policy.sample_actions(batch, eps=noise)
+    z = torch.zeros(2, policy.cfg.latent_dim)  # the reference: the prefix recomputed at every field evaluation
+    field = lambda x, tau: policy.velocity(policy.encode_prefix(batch, z), x, tau)
+    recomputed = M.integrate(field, noise.float(), policy.cfg.num_steps, policy.cfg.integrator)
     assert torch.allclose(cached, recomputed, atol=1e-5)
-    assert torch.equal(cached, policy.sample_actions(batch, noise=noise))  # deterministic given the noise
+    assert torch.equal(cached, policy.sample_actions(batch, eps=noise))  # deterministic given the noise
 
 
 # --- truncation, freezing, gradients ---------------------------------------------------------------------------
@@ -140,12 +142,12 @@ def test_padded_actions_do_not_count(policy, monkeypatch):
     batch = make_batch(policy)
     noise, tau = torch.randn_like(batch["actions"]), torch.full((2,), 0.3)
     monkeypatch.setattr(policy, "velocity", lambda prefix, x, t: torch.zeros_like(x))  # loss sees only the target
-    base, _ = policy(batch, noise=noise, tau=tau, z_mode="zero")
+    base, _ = policy(batch, eps=noise, tau=tau, z_mode="zero")
     batch["actions"][0, -3:] += 100.0  # padded steps only
-    moved, _ = policy(batch, noise=noise, tau=tau, z_mode="zero")
+    moved, _ = policy(batch, eps=noise, tau=tau, z_mode="zero")
     assert torch.equal(base, moved)
     batch["actions"][0, 0] += 100.0  # a real step
-    assert policy(batch, noise=noise, tau=tau, z_mode="zero")[0] > base + 1
+    assert policy(batch, eps=noise, tau=tau, z_mode="zero")[0] > base + 1
 
 
 # --- checkpoints and transfer ----------------------------------------------------------------------------------
@@ -155,7 +157,7 @@ def test_save_load_reproduces_actions_bit_for_bit(policy, tmp_path):
     policy.save_pretrained(tmp_path / "ckpt", stats=stats)  # overwriting an existing checkpoint is atomic too
     loaded = M.XSVLA.from_pretrained(tmp_path / "ckpt").eval()
     batch, noise = make_batch(policy), torch.randn(2, policy.cfg.chunk_size, policy.cfg.action_dim)
-    assert torch.equal(policy.sample_actions(batch, noise=noise), loaded.sample_actions(batch, noise=noise))
+    assert torch.equal(policy.sample_actions(batch, eps=noise), loaded.sample_actions(batch, eps=noise))
     assert loaded.stats["observation.state"]["std"] == [1.0] * 8
     assert json.loads((tmp_path / "ckpt" / "config.json").read_text())["xsvla"]["chunk_size"] == 8
     with pytest.raises(ValueError, match="action_dim = 7"):
@@ -179,7 +181,7 @@ def test_named_tiny_geometries_set_the_image_tokens(tmp_path):
     loaded = M.XSVLA.from_pretrained(tmp_path / "ckpt").eval()  # rebuilt from config.json: the geometry travels
     batch, noise = make_batch(p), torch.randn(2, p.cfg.chunk_size, p.cfg.action_dim)
     assert loaded.vlm_config.scale_factor == 1
-    assert torch.equal(p.sample_actions(batch, noise=noise), loaded.sample_actions(batch, noise=noise))
+    assert torch.equal(p.sample_actions(batch, eps=noise), loaded.sample_actions(batch, eps=noise))
 
 
 def test_tiny_tokenizer_is_reproduced_exactly():

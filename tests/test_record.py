@@ -4,10 +4,8 @@ import json
 import numpy as np
 import pytest
 
+from sim import expert, record, tabletop
 from xsvla import lerobot
-from sim import expert
-from sim import record
-from sim import tabletop
 
 
 def test_record_reads_back_frame_exact(tmp_path):

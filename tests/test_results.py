@@ -6,8 +6,8 @@ import statistics
 import pytest
 from PIL import Image
 
-from analysis import results
 import sim_eval
+from analysis import results
 from sim import results_format
 
 REASONS = ("wrong_object", "nothing_grasped", "dropped", "timeout")  # timeout counts as "other"
@@ -231,7 +231,7 @@ def test_readme_block_replaced_rest_unchanged(tree, capsys):
     assert text.startswith(head + results.BEGIN + "\n") and text.endswith(results.END + tail)
     assert "old numbers" not in text and "| CSD w/o LFM | 30 [11, 60] |" in text
     assert "| reduced_csd3000_lfm1000 |" in md and "| reduced_csd3000_lfm1000 |" not in text  # one suite only
-    assert "1 more run on fewer suites (the spatial-suite studies): [results/RESULTS.md](results/RESULTS.md)" in text
+    assert "1 more run: [results/RESULTS.md](results/RESULTS.md)" in text  # the README holds the paper's rows only
     assert "(results/success.png)" in text and "(success.png)" in md  # links relative to each file
     results.main(["--results", str(tree / "results"), "--readme", str(readme)])
     assert readme.read_text() == text  # idempotent
@@ -254,7 +254,7 @@ def test_figure_one_row_per_four_suite_run(tree):
     assert px(1, 0, 0.9) != results.FIG_COLORS["paper"]  # no dot where the rate is not
 
 
-def test_readme_keeps_full_csd_tables_for_the_default_and_the_best_only(tree):
+def test_results_md_keeps_every_csd_table_and_the_readme_none(tree):
     def res(ckpt, micro, dataset="demos/tabletop"):
         k = round(500 * micro)
         score = {"n": 500, "correct": k, "micro": micro, "macro": micro / 2,
@@ -270,18 +270,16 @@ def test_readme_keeps_full_csd_tables_for_the_default_and_the_best_only(tree):
     readme.write_text(f"{results.BEGIN}\n{results.END}\n")
     full = results.main(["--results", str(tree / "results"), "--readme", str(readme)])
     text = readme.read_text()
-    for md in (full, text):  # every checkpoint's summary row, in load order (default first)
-        assert row(md, "`csd.ckpt`")[:5] == ["`csd.ckpt`", "demos/tabletop", "37.8 / 18.9", "-", "15.0"]
-        assert row(md, "`mid.ckpt`")[2] == "50.0 / 25.0"
-        assert md.index("| `csd.ckpt` |") < md.index("| `best.ckpt` |") < md.index("| `mid.ckpt` |")
-    assert row(text, "`mid.ckpt`")[-1] == "results/csd/b_mid/results.md"  # its own markdown where there is one
-    assert row(text, "`best.ckpt`")[-1] == "results/csd/a_best/results.json"
+    md = full  # every checkpoint's summary row, in load order (default first)
+    assert row(md, "`csd.ckpt`")[:5] == ["`csd.ckpt`", "demos/tabletop", "37.8 / 18.9", "-", "15.0"]
+    assert row(md, "`mid.ckpt`")[2] == "50.0 / 25.0"
+    assert md.index("| `csd.ckpt` |") < md.index("| `best.ckpt` |") < md.index("| `mid.ckpt` |")
+    assert row(md, "`mid.ckpt`")[-1] == "csd/b_mid/results.md"  # its own markdown where there is one (from results/)
+    assert row(md, "`best.ckpt`")[-1] == "csd/a_best/results.json"
     heads = lambda md: [line for line in md.splitlines() if line.startswith("#### `")]
     assert len(heads(full)) == 3  # RESULTS.md: every checkpoint's full tables
-    assert [h.split("`")[1] for h in heads(text)] == ["csd.ckpt", "best.ckpt"]  # README: the default and the best
-    line = next(x for x in text.splitlines() if x.startswith("Full tables below for 2 of the 3 checkpoints"))
-    assert "results/RESULTS.md" in line and "(results/RESULTS.md)" not in line
-    assert "results/RESULTS.md" in text and "Full tables below" not in full
+    assert heads(text) == [] and "| `csd.ckpt` |" not in text  # README: the headline table only
+    assert "(results/RESULTS.md)" in text
 
 
 def test_csd_and_latent_sections_beside_the_paper(tree):

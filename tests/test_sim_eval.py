@@ -9,13 +9,10 @@ import pytest
 import torch
 
 import data
-from xsvla import lerobot
-from sim import libero_env
-from sim import record
+import model
 import sim_eval
-from sim import results_format
-from sim import video
-from sim import tabletop
+from sim import libero_env, record, results_format, tabletop, video
+from xsvla import lerobot
 
 HAVE_LIBERO = importlib.util.find_spec("libero") is not None
 libero = pytest.mark.skipif(not HAVE_LIBERO, reason="LIBERO not installed (pip install -r requirements-libero.txt)")
@@ -34,7 +31,6 @@ def episodes(out):
 @pytest.fixture(scope="module")
 def tiny_ckpt(tmp_path_factory):
     """A random-init tiny policy saved the way lfm.py saves one (config, weights, stats, processor)."""
-    import model
     torch.manual_seed(0)
     policy = model.XSVLA(model.XSVLAConfig.preset("tiny"))
     stats = {lerobot.STATE_KEY: {"mean": [0.0] * 8, "std": [0.1] * 8},
@@ -126,9 +122,9 @@ def test_model_wrapper_batch_queue_and_clipping(tiny_ckpt, monkeypatch):
     assert not policy.training
     calls, real = [], policy.sample_actions
 
-    def spy(batch, noise=None, num_steps=None, z=None):
-        calls.append((batch, noise, z))
-        return real(batch, noise=noise, num_steps=num_steps, z=z) * 0 + torch.linspace(-3, 3, 7)  # normalised chunk
+    def spy(batch, eps=None, num_steps=None, z=None):
+        calls.append((batch, eps, z))
+        return real(batch, eps=eps, num_steps=num_steps, z=z) * 0 + torch.linspace(-3, 3, 7)  # normalised chunk
     monkeypatch.setattr(policy, "sample_actions", spy)
     env = tabletop.make_env("tabletop_spatial", 2)
     obs, _ = env.reset(options={"init_state": 0})
@@ -151,7 +147,6 @@ def test_model_wrapper_batch_queue_and_clipping(tiny_ckpt, monkeypatch):
     (_, n1, z1), (_, n2, z2) = calls[-2:]
     assert z1.shape == (1, policy.cfg.latent_dim) and torch.equal(z1, z2) and z1.abs().sum() > 0  # per episode seed
     assert torch.equal(n1, calls[0][1])  # the chunk noise is drawn first, as with z = 0
-    import model
     blind = model.XSVLA(model.XSVLAConfig.preset("tiny", use_latent=False))
     with pytest.raises(SystemExit, match="--latent prior: this checkpoint has no latent"):
         sim_eval.ModelPolicy(blind, latent="prior")
@@ -161,7 +156,7 @@ def test_model_wrapper_batch_queue_and_clipping(tiny_ckpt, monkeypatch):
     np.testing.assert_allclose(got[:-1], acts[0][:-1], atol=1e-6)  # the arm's commands untouched
     assert acts[0][-1] == pytest.approx(1.0) and got[-1] == 1.0  # clipped +1.5 -> +1 either way
     monkeypatch.setattr(policy, "sample_actions", 
-                        lambda batch, noise=None, num_steps=None, z=None: torch.full((1, policy.cfg.chunk_size, 7),
+                        lambda batch, eps=None, num_steps=None, z=None: torch.full((1, policy.cfg.chunk_size, 7),
                                                                                      -0.1))
     binary.reset(env, seed=11)
     continuous = sim_eval.ModelPolicy(policy, n_action_steps=5)

@@ -44,7 +44,6 @@ TEACHER_PROMPT = (
     "object in this image normalised to [0, 1000] (x to the right, y downwards) and confidence is how sure you are.")
 
 
-
 # ----------------------------------------------------------------------------- the 3x3 vocabulary
 def quantize(x: float, y: float) -> str:
     """Center (x, y) in [0, 1000] -> one of LABELS: r = min(floor(3y/1001), 2), q = min(floor(3x/1001), 2)."""
@@ -110,7 +109,6 @@ def parse_teacher_output(text: str, reasons: Counter | None = None) -> dict | No
     if not 0 <= c <= 1:
         return reject("confidence_out_of_range")
     return {"x": x, "y": y, "confidence": c}
-
 
 
 # ----------------------------------------------------------------------------- teachers
