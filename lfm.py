@@ -255,7 +255,7 @@ def save_checkpoint(out: Path, policy, optimizer, step: int, train_config: dict,
             shutil.copyfile(metrics_path, tmp / "metrics.jsonl")
 
 
-def load_checkpoint(out: Path, device):
+def load_for_resume(out: Path, device):
     """(policy, training state) from out/ (or the previous copy if a save was cut between its renames)."""
     old = out.with_name(f".{out.name}.old")
     ckpt = out if (out / TRAIN_STATE).exists() else old if (old / TRAIN_STATE).exists() else None
@@ -445,7 +445,7 @@ class Trainer:
 
 def resume_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], device):
     """The checkpoint in --out and its training state, checked against this run's data and flags."""
-    policy, state = load_checkpoint(Path(cfg.out), device)
+    policy, state = load_for_resume(Path(cfg.out), device)
     where = f"--resume {cfg.out}"
     check_stats(policy.stats, policy.cfg, cfg.state_key, cfg.action_key, where)
     want = {"use_latent": not cfg.no_latent, "num_cameras": len(image_keys),

@@ -407,7 +407,8 @@ class XSVLA(nn.Module):
         "zero" (z = 0, the deployment latent) or "prior" (z ~ N(0, I): a diagnostic -- a collapsed decoder trained on
         posterior samples has only seen z with norm near sqrt(latent_dim), never near 0, so "prior" separates that
         typical-set effect from information). In training, cfg.z_dropout (a study option, 0 by default) zeroes
-        the posterior z of that fraction of samples, as classifier-free guidance drops its condition."""
+        the posterior z of that fraction of samples, as classifier-free guidance drops its condition (the KL still
+        covers every sample)."""
         if z_mode not in ("posterior", "zero", "prior"):
             raise ValueError(f"z_mode must be 'posterior', 'zero' or 'prior', got {z_mode!r}")
         if not self.cfg.use_latent:
