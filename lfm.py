@@ -9,9 +9,8 @@ Implements Method §Stage 2 and App. A.2 of the paper, with the transfer of App.
           kl_warmup_steps (10,000 at paper scale), lambda_FM = 1.
 Everything (vision, language, expert, CVAE) trains end to end. At inference z = 0, so the
 held-out flow loss is logged with the posterior z, with z = 0 (the "z = 0 gap") and with a prior
-sample: a decoder that leans on z shows both gaps; a collapsed latent shows a KL near 0 and no prior
-gap, and may still show a z = 0 gap (z = 0 is not a norm its decoder saw in training: measured
-+11 % at KL 0.000 on the spatial100_aim4 XS-VLA run, EXPERIMENTS.md).
+sample (z_diagnostic): a decoder that leans on z shows both gaps; a collapsed latent shows a KL near 0
+and no prior gap, and may still show a z = 0 gap (z = 0 is not a norm its decoder saw in training).
 
     python lfm.py --init csd.ckpt                        # embedded default (tiny) -> lfm.ckpt/
     python lfm.py --init none --out lfm_only.ckpt        # "LFM only": vanilla backbone
@@ -27,14 +26,11 @@ Choices where the paper is silent (named, with their source):
   decay to min_lr at the last step (SmolVLA's recipe; paper preset lr 1e-4 -> 2.5e-6, 1,000
   warmup steps, weight decay 1e-10, batch 32 per process). lambda_FM = 1 (only the ratio
   to lambda_KL matters; model flag --lambda_fm). The final lambda_KL = 3e-3 is this repo's
-  choice from the z = 0 diagnostic (the paper gives only the warmup length): on 80 tabletop
-  demos (64 px, batch 16, KL summed over 32 latent dims) the held-out z = 0 flow loss exceeded
-  the posterior-z one by +149 % at 1e-4 and +56 % at 1e-3 after 800 steps (the decoder leans
-  on z), by <= 0.4 % at 3e-3 (KL 0.09-0.26 nats) and at 1e-2 (KL 0.01: collapsed).
+  choice from the z = 0 diagnostic (the paper gives only the warmup length): the smallest weight
+  of a sweep whose held-out z = 0 gap stayed under 1 % (docs/EXPERIMENTS.md has the sweep).
 - bf16 autocast: on CUDA, and on CPU for the paper geometry where the CPU has AMX or AVX-512
-  BF16 (model.cpu_bf16_matmul); the tiny preset measured about 2x slower in bf16 than fp32 on
-  the project's Intel CPU, so it trains in fp32 there (--dtype to force;
-  the rule is model.use_bf16, which csd.py shares).
+  BF16 (runtime.cpu_bf16_matmul); the tiny preset trains in fp32 on CPU, where bf16 is slower at
+  its size (--dtype to force; the rule is runtime.use_bf16, which csd.py shares).
 - the tiny preset keeps the paper's ratio of KL warmup to training length (10k / 160k = 1/16)
   and says so at start.
 - held-out diagnostics use the last `holdout_frac` of the episodes (data.split_episodes); the
@@ -48,12 +44,11 @@ Choices where the paper is silent (named, with their source):
 - `--batch_size` is per process; the effective batch is batch_size x world size.
 - `--z_dropout p` (not in the paper; 0 by default): in training, a fraction p of the samples gets z = 0 instead
   of its posterior sample, as classifier-free guidance drops its condition, so the deployment z = 0 is an input
-  the decoder has seen (the z = 0 gap above) and a latent that carries information need not be all of the answer.
-  Measured (EXPERIMENTS.md): at p = 0.5 the gap closes but the latent empties (0.009 nats against 3.4 at p = 0).
+  the decoder has seen (the z = 0 gap above) and a latent that carries information need not be all of the answer
+  (a study option; docs/EXPERIMENTS.md has what it did).
 - no image augmentation by default (SmolVLA's; the paper names none for stage 2). `--random_shift N`
   moves each training image by up to N px (augment.random_shift, DrQ's), a study flag.
 """
-import argparse
 import contextlib
 import dataclasses
 import json
@@ -62,7 +57,6 @@ import os
 import shutil
 import sys
 import time
-import typing
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -71,10 +65,10 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from xsvla import augment
 import data
-from xsvla import runtime
 import model
+from sim import record
+from xsvla import augment, lerobot, runtime
 
 # ----------------------------------------------------------------------------- config
 PAPER_STEPS, PAPER_KL_WARMUP = 160_000, 10_000  # App. A.2
@@ -87,9 +81,8 @@ PRESETS = {  # training defaults per model preset; a flag overrides any of them
                   kl_weight=3e-3, kl_warmup_steps=PAPER_KL_WARMUP, eval_every=5000, eval_batches=8, save_every=10_000,
                   num_workers=4),
 }
-# Named training budgets (issue 7: "a named budget of at most 3 hours on this 2-core machine"): tiny preset only,
-# sized at 1.5 steps/s (batch 32, 1 thread + 1 loader worker), the low end measured alone: 1.5-2.5 steps/s with the
-# latent across sessions, 2.0 without it, 1.1-1.2 when an evaluation shared the CPU. `default` is the preset's own.
+# Named CPU budgets for the tiny preset: at most 1 h / 3 h on a 2-core CPU at 1.5 steps/s (batch 32, one thread and
+# one loader worker; docs/MEASUREMENTS.md). `default` is the preset's own.
 BUDGETS = {"default": {}, "1h": dict(steps=5000), "3h": dict(steps=16000)}
 SMOKE = dict(steps=4, batch_size=2, warmup_steps=2, eval_every=2, eval_batches=1, save_every=2, num_workers=0)
 
@@ -99,24 +92,24 @@ class TrainConfig:
     preset: str = "tiny"  # model and training preset: tiny | paper
     init: str = "none"  # stage-1 checkpoint folder (csd.ckpt/) whose backbone initialises the VLM, or "none"
     no_latent: bool = False  # "w/o LFM": no CVAE, no z token (standard SmolVLA flow matching)
-    dataset: str = data.DEFAULT_DATASET  # LeRobot dataset folder or hub id; the embedded one is recorded if missing
-    image_keys: str = ",".join(data.LIBERO_IMAGE_KEYS)  # comma-separated camera features, in model order
-    state_key: str = data.STATE_KEY  # proprioceptive state feature
-    action_key: str = data.ACTION_KEY  # action feature
+    dataset: str = record.DEFAULT_DATASET  # LeRobot dataset folder or hub id; the embedded one is recorded if missing
+    image_keys: str = ",".join(lerobot.LIBERO_IMAGE_KEYS)  # comma-separated camera features, in model order
+    state_key: str = lerobot.STATE_KEY  # proprioceptive state feature
+    action_key: str = lerobot.ACTION_KEY  # action feature
     holdout_frac: float = 0.1  # last fraction of episodes held out for the z = 0 diagnostic (0: none)
     out: str = "lfm.ckpt"  # checkpoint folder (written atomically)
     metrics: str = ""  # metrics.jsonl path; "" = <out>.metrics.jsonl beside out (as csd.py), copied into each checkpoint
     budget: str = "default"  # named budget for the tiny preset on the 2-core CPU: default (3,000 steps) | 1h | 3h
-    steps: int | None = None  # optimiser steps in total (schedule length); None = the budget's, else the preset's
+    steps: int | None = None  # optimiser steps in total; None = the budget's, else the preset's (paper 160,000, App. A.2)
     stop_after: int = 0  # stop (and save) once this step is reached, as if interrupted; 0 = run to `steps`
-    batch_size: int | None = None  # per process; None = preset
-    lr: float | None = None  # peak learning rate; None = preset
-    min_lr: float | None = None  # learning rate at the last step (cosine floor); None = preset
-    warmup_steps: int | None = None  # linear lr warmup; None = preset
-    weight_decay: float | None = None  # AdamW weight decay; None = preset
+    batch_size: int | None = None  # per process; None = preset (32 [silent; SmolVLA])
+    lr: float | None = None  # peak learning rate; None = preset (paper 1e-4 [silent; SmolVLA]; tiny 3e-4)
+    min_lr: float | None = None  # lr at the last step (cosine floor); None = preset (paper 2.5e-6 [SmolVLA]; tiny 3e-5)
+    warmup_steps: int | None = None  # linear lr warmup; None = preset (paper 1,000 [SmolVLA]; tiny 100)
+    weight_decay: float | None = None  # AdamW weight decay; None = preset (paper 1e-10 [SmolVLA]; tiny 1e-2)
     grad_clip: float = 10.0  # max global grad norm (SmolVLA)
     random_shift: int = 0  # stage-2 image augmentation: random shift of up to N px per image (paper silent, SmolVLA 0)
-    kl_weight: float | None = None  # lambda_KL after warmup; None = preset
+    kl_weight: float | None = None  # lambda_KL after warmup; None = preset (3e-3 [silent; this repo's choice])
     kl_warmup_steps: int | None = None  # lambda_KL linear warmup; None = preset (paper 10,000; tiny steps/16)
     eval_every: int | None = None  # held-out z / z = 0 diagnostic interval; None = preset
     eval_batches: int | None = None  # held-out batches per diagnostic; None = preset
@@ -161,49 +154,14 @@ class TrainConfig:
 MODEL_FLAGS_SKIP = {"use_latent", "state_dim", "action_dim", "num_cameras"}  # set from --no_latent and the dataset
 
 
-def _flag_type(hint):
-    """int | None -> int; bool -> a true/false parser; a type argparse cannot take (tuples...) -> None."""
-    args = [a for a in typing.get_args(hint) if a is not type(None)]
-    base = args[0] if len(args) == 1 else hint
-    if base is bool:
-        return model.flag_bool
-    return base if base in (int, float, str) else None
-
-
 def parse_args(argv=None) -> tuple[TrainConfig, dict]:
-    """Flat flags from TrainConfig and from model.XSVLAConfig (model flags default to the preset)."""
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f, hint in ((f, typing.get_type_hints(TrainConfig)[f.name]) for f in fields(TrainConfig)):
-        if hint is bool:
-            p.add_argument(f"--{f.name}", nargs="?", const=True, default=f.default, type=_flag_type(bool))
-        else:
-            p.add_argument(f"--{f.name}", type=_flag_type(hint), default=f.default)
-    train_names = {f.name for f in fields(TrainConfig)}
-    mhints = typing.get_type_hints(model.XSVLAConfig)
-    model_names = []
-    for f in fields(model.XSVLAConfig):
-        typ = _flag_type(mhints[f.name])
-        if f.name in train_names or f.name in MODEL_FLAGS_SKIP or typ is None:
-            continue
-        p.add_argument(f"--{f.name}", type=typ, default=None, help="model (default: the preset's value)")
-        model_names.append(f.name)
-    args = vars(p.parse_args(argv))
-    try:
-        cfg = TrainConfig(**{k: args[k] for k in train_names})
-    except ValueError as e:
-        raise SystemExit(f"lfm.py: {e}") from None
-    return cfg, {k: args[k] for k in model_names if args[k] is not None}
+    """Flat flags from TrainConfig and from model.XSVLAConfig (model flags default to the preset's values)."""
+    cfg, given = runtime.parse(TrainConfig, argv, doc=__doc__, also=model.XSVLAConfig, also_skip=MODEL_FLAGS_SKIP)
+    train = {f.name for f in fields(TrainConfig)}
+    return cfg, {k: v for k, v in given.items() if k not in train}
 
 
 # ----------------------------------------------------------------------------- schedules (pure)
-def lr_at(step: int, lr: float, min_lr: float, warmup_steps: int, total_steps: int) -> float:
-    """Learning rate for the update with 0-based index `step`: linear warmup to lr, cosine to min_lr at the end."""
-    if step < warmup_steps:
-        return lr * (step + 1) / warmup_steps
-    progress = min(1.0, (step - warmup_steps) / max(1, total_steps - 1 - warmup_steps))
-    return min_lr + 0.5 * (lr - min_lr) * (1.0 + math.cos(math.pi * progress))
-
-
 def kl_weight_at(step: int, kl_weight: float, warmup_steps: int) -> float:
     """lambda_KL for the update with 0-based index `step`: 0 at step 0, linear to kl_weight at warmup_steps."""
     if warmup_steps <= 0:
@@ -212,17 +170,17 @@ def kl_weight_at(step: int, kl_weight: float, warmup_steps: int) -> float:
 
 
 # ----------------------------------------------------------------------------- data
-def open_dataset(cfg: TrainConfig, image_keys: list[str], rank: int) -> data.LeRobotDataset:
+def open_dataset(cfg: TrainConfig, image_keys: list[str], rank: int) -> lerobot.LeRobotDataset:
     """The training dataset, validated for the features the policy needs before anything trains."""
-    if cfg.dataset == data.DEFAULT_DATASET:
+    if cfg.dataset == record.DEFAULT_DATASET:
         if rank == 0:
-            data.ensure_embedded_dataset(cfg.dataset)
+            record.ensure_embedded_dataset(cfg.dataset)
         if dist.is_initialized():
             dist.barrier()
     needed = [*image_keys, cfg.state_key, cfg.action_key]
     try:
-        ds = data.LeRobotDataset(cfg.dataset)
-    except (data.DatasetError, ValueError) as e:
+        ds = lerobot.LeRobotDataset(cfg.dataset)
+    except (lerobot.DatasetError, ValueError) as e:
         raise SystemExit(f"lfm.py: {e}") from None
     missing = [k for k in needed if k not in ds.features]
     if missing:
@@ -289,28 +247,22 @@ def build_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], s
 
 
 def save_checkpoint(out: Path, policy, optimizer, step: int, train_config: dict, metrics_path: Path):
-    """Write out/ atomically: a complete temporary folder, then renamed over the old one."""
-    tmp, old = out.with_name(f".{out.name}.tmp"), out.with_name(f".{out.name}.old")
-    shutil.rmtree(tmp, ignore_errors=True)
-    policy.save_pretrained(str(tmp), stats=policy.stats, train_config={**train_config, "step": step})
-    torch.save({"step": step, "optimizer": optimizer.state_dict()}, tmp / TRAIN_STATE)
-    if metrics_path.exists():
-        shutil.copyfile(metrics_path, tmp / "metrics.jsonl")
-    shutil.rmtree(old, ignore_errors=True)
-    if out.exists():
-        out.rename(old)
-    tmp.rename(out)
-    shutil.rmtree(old, ignore_errors=True)
+    """out/ atomically (runtime.atomic_dir): the policy (XSVLA.save_pretrained), the optimizer and step, the metrics."""
+    with runtime.atomic_dir(out) as tmp:
+        policy.save_pretrained(tmp, stats=policy.stats, train_config={**train_config, "step": step})
+        torch.save({"step": step, "optimizer": optimizer.state_dict()}, tmp / TRAIN_STATE)
+        if metrics_path.exists():
+            shutil.copyfile(metrics_path, tmp / "metrics.jsonl")
 
 
-def load_checkpoint(out: Path, device):
+def load_for_resume(out: Path, device):
     """(policy, training state) from out/ (or the previous copy if a save was cut between its renames)."""
     old = out.with_name(f".{out.name}.old")
     ckpt = out if (out / TRAIN_STATE).exists() else old if (old / TRAIN_STATE).exists() else None
     if ckpt is None:
         raise SystemExit(f"lfm.py: --resume: no training checkpoint in {out} (no {TRAIN_STATE}); "
                          f"start without --resume")
-    policy = model.XSVLA.from_pretrained(str(ckpt), device=str(device))
+    policy = model.load_policy(ckpt, device)
     state = torch.load(ckpt / TRAIN_STATE, map_location=device, weights_only=True)
     return policy, state
 
@@ -327,7 +279,7 @@ def param_counts(policy) -> str:
 
 # ----------------------------------------------------------------------------- the z = 0 diagnostic
 @torch.no_grad()
-def evaluate(policy, batches, n_batches: int, seed: int, autocast) -> dict:
+def z_diagnostic(policy, batches, n_batches: int, seed: int, autocast) -> dict:
     """Held-out flow loss with the posterior z, with z = 0 and with z ~ N(0, I) (paired: the same tau and eps), and
     the action error of sample_actions (z = 0, as deployed), in normalised units. z0_gap is z = 0 against the
     posterior; zprior_gap is a prior sample against the posterior (no information about the chunk, but the norm
@@ -341,15 +293,14 @@ def evaluate(policy, batches, n_batches: int, seed: int, autocast) -> dict:
             actions = b["actions"]  # (B, S, A)
             tau = model.sample_tau(actions.shape[0], policy.cfg, actions.device)  # (B,)
             eps = torch.randn_like(actions)
+            modes = ("posterior", "zero", "prior") if policy.cfg.use_latent else ("posterior",)
             with autocast():
-                _, m = policy(b, kl_weight=0.0, noise=eps, tau=tau)
-                _, m0 = policy(b, kl_weight=0.0, noise=eps, tau=tau, z_mode="zero") if policy.cfg.use_latent else (0, m)
-                _, mp = policy(b, kl_weight=0.0, noise=eps, tau=tau, z_mode="prior") if policy.cfg.use_latent else (0, m)
-                pred = policy.sample_actions(b, noise=eps).float()
-            keep = (~b["action_is_pad"]).unsqueeze(-1).float()  # (B, S, 1)
-            err = ((pred - actions) ** 2 * keep).sum() / (keep.sum() * actions.shape[-1]).clamp(min=1)
-            for k, v in (("flow_loss_z", m["flow_loss"]), ("flow_loss_z0", m0["flow_loss"]),
-                         ("flow_loss_zprior", mp["flow_loss"]), ("kl", m["kl"]), ("action_mse_z0", err)):
+                m = {mode: policy(b, eps=eps, tau=tau, z_mode=mode)[1] for mode in modes}  # paired: same tau, eps
+                pred = policy.sample_actions(b, eps=eps).float()
+            err = model.masked_mean((pred - actions) ** 2, ~b["action_is_pad"])
+            flow = {mode: m.get(mode, m["posterior"])["flow_loss"] for mode in ("posterior", "zero", "prior")}
+            for k, v in (("flow_loss_z", flow["posterior"]), ("flow_loss_z0", flow["zero"]),
+                         ("flow_loss_zprior", flow["prior"]), ("kl", m["posterior"]["kl"]), ("action_mse_z0", err)):
                 out[k] += float(v) / n_batches
     out["z0_gap"] = out["flow_loss_z0"] / max(out["flow_loss_z"], 1e-12) - 1.0
     out["zprior_gap"] = out["flow_loss_zprior"] / max(out["flow_loss_z"], 1e-12) - 1.0
@@ -401,7 +352,7 @@ class Trainer:
     def train_step(self, items) -> dict:
         cfg, step = self.cfg, self.step
         batch = to_device(items, self.policy, self.device)
-        lr = lr_at(step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.steps)
+        lr = runtime.lr_at(step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.steps)
         klw = kl_weight_at(step, cfg.kl_weight, cfg.kl_warmup_steps)
         for g in self.opt.param_groups:
             g["lr"] = lr
@@ -429,17 +380,17 @@ class Trainer:
 
     def save(self):
         if self.rank == 0:
-            run = {"world_size": self.world, "data_layouts": data.recorded_layouts(self.train_ds.ds.info)}
+            run = {"world_size": self.world, "data_layouts": record.recorded_layouts(self.train_ds.ds.info)}
             save_checkpoint(self.out, self.policy, self.opt, self.step, dataclasses.asdict(self.cfg) | run,
                             self.metrics_path)
         self.last_saved = self.step
 
     def held_out_eval(self) -> dict:
-        """evaluate() on the fixed diagnostic frames (eval_batches_for), as the model is now."""
+        """z_diagnostic() on the fixed diagnostic frames (eval_batches_for), as the model is now."""
         held_ds, index_lists = self.eval_set
         batches = (to_device(torch.utils.data.default_collate([held_ds[i] for i in idx]), self.policy, self.device)
                    for idx in index_lists)
-        return evaluate(self.policy, batches, len(index_lists), seed=12345, autocast=self.autocast)
+        return z_diagnostic(self.policy, batches, len(index_lists), seed=12345, autocast=self.autocast)
 
     def run_eval(self, fh, bar):
         if self.rank != 0 or not self.eval_set[1]:
@@ -495,7 +446,7 @@ class Trainer:
 
 def resume_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], device):
     """The checkpoint in --out and its training state, checked against this run's data and flags."""
-    policy, state = load_checkpoint(Path(cfg.out), device)
+    policy, state = load_for_resume(Path(cfg.out), device)
     where = f"--resume {cfg.out}"
     check_stats(policy.stats, policy.cfg, cfg.state_key, cfg.action_key, where)
     want = {"use_latent": not cfg.no_latent, "num_cameras": len(image_keys),
@@ -542,7 +493,7 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device) -> T
     optimizer = make_optimizer(policy, cfg)
     if state is not None:
         optimizer.load_state_dict(state["optimizer"])
-    bf16 = model.use_bf16(cfg.dtype, device, cfg.preset == "paper")
+    bf16 = runtime.use_bf16(cfg.dtype, device, cfg.preset == "paper")
     say(f"dataset {ds.root}: {ds.num_episodes} episodes, {len(ds)} frames; train {len(train_eps)} episodes "
         f"({len(train_ds)} frames), held out {len(held_eps)} episodes ({len(held_ds) if held_eps else 0} frames)")
     say(f"policy: {param_counts(policy)}; use_latent={mcfg.use_latent}; chunk {mcfg.chunk_size}; "
@@ -556,7 +507,7 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device) -> T
 
 
 def diagnose(cfg: TrainConfig, overrides: dict) -> dict:
-    """`--diagnose`: the z diagnostic of evaluate() for an existing checkpoint, on the run's held-out frames."""
+    """`--diagnose`: z_diagnostic() for an existing checkpoint, on the run's held-out frames."""
     if not (Path(cfg.out) / TRAIN_STATE).is_file():
         raise SystemExit(f"--diagnose: {cfg.out} is not an lfm.py checkpoint (no {TRAIN_STATE}); pass it with --out")
     trainer = setup(cfg, overrides, 0, 1, runtime.resolve_device(cfg.device))
@@ -567,11 +518,16 @@ def diagnose(cfg: TrainConfig, overrides: dict) -> dict:
 
 
 def main(argv=None):
-    cfg, overrides = parse_args(argv)
+    given, overrides = parse_args(argv)
     try:
-        cfg = cfg.resolved()
+        cfg = given.resolved()
     except ValueError as e:
         raise SystemExit(f"lfm.py: {e}") from None
+    filled = {k: v for k, v in dataclasses.asdict(cfg).items() if getattr(given, k) is None}
+    if filled and int(os.environ.get("RANK", "0")) == 0:
+        source = "preset " + cfg.preset + (f", budget {cfg.budget}" if cfg.budget != "default" else "") + \
+                 (", --smoke" if cfg.smoke else "")
+        print(f"{source}: " + ", ".join(f"{k} {v}" for k, v in filled.items()))
     if cfg.diagnose:
         return diagnose(dataclasses.replace(cfg, resume=True), overrides)
     rank, world, device = runtime.init_distributed(cfg.device, cfg.threads, cfg.num_workers)

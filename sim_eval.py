@@ -32,7 +32,7 @@ Protocol (choices where the paper is silent, with their source):
   rebuilt. An exception inside the policy is a bug and stops the run.
 - Failure reasons: tabletop env.failure_reason() ("wrong_object", "nothing_grasped", "dropped", "other");
   LIBERO has no such analysis: "timeout".
-- Approach (tabletop only; issue 7's grounding question): per episode env.approach() -- which object the gripper
+- Approach (tabletop only; grounding question): per episode env.approach() -- which object the gripper
   reached first ("target" = the first sub-task's object, "other", "none") and its closest approach to the target
   in cm; for pick tasks how far the grasp of that object got (tabletop.GRASP_STAGES: far / over / closed /
   pinched / lifted), whether it let go of a pinched object before lifting it ("let_go"), the lowest eef height
@@ -81,13 +81,13 @@ import torch
 from tqdm import tqdm
 
 import data
-from sim import expert
-from xsvla import runtime
-from sim import tabletop
+import model
+from sim import expert, record, tabletop
 from sim.libero_env import LIBERO_STEP_LIMITS, LiberoEnv, import_libero, libero_task_names
 from sim.results_format import (EPISODE_OPTIONAL, EPISODE_SCHEMA, approach_summary, format_table, layouts_note,
                                 validate_results, wilson)
 from sim.video import EpisodeVideo, contact_sheet
+from xsvla import lerobot, runtime
 
 POLICIES = ("model", "expert", "random")
 
@@ -194,23 +194,11 @@ class ExpertPolicy(BlindPolicy):
 
 
 def load_checkpoint(path: str, device: str):
-    """XSVLA.from_pretrained with the checks that turn a wrong checkpoint into one clear message."""
-    import model as xsvla
+    """model.load_policy, for the simulators' 8-D state, 7-D action and two cameras."""
     if not (Path(path) / "config.json").is_file():
         raise SystemExit(f"--ckpt {path}: no checkpoint there (expected a folder with config.json written by "
                          f"`python lfm.py`); train one or pass --policy expert|random")
-    try:
-        policy = xsvla.XSVLA.from_pretrained(path, device=device)
-    except Exception as e:
-        raise SystemExit(f"--ckpt {path}: cannot load as an XS-VLA checkpoint ({type(e).__name__}: {e})")
-    want = {"state_dim": 8, "action_dim": 7, "num_cameras": 2}
-    bad = {k: getattr(policy.cfg, k) for k, v in want.items() if getattr(policy.cfg, k) != v}
-    if bad:
-        raise SystemExit(f"--ckpt {path}: incompatible with the simulators ({bad}; expected {want})")
-    missing = [k for k in (data.STATE_KEY, data.ACTION_KEY) if k not in (policy.stats or {})]
-    if missing:
-        raise SystemExit(f"--ckpt {path}: no normalisation stats for {missing} in the checkpoint")
-    return policy
+    return model.load_policy(path, device, want={"state_dim": 8, "action_dim": 7, "num_cameras": 2})
 
 
 class ModelPolicy:
@@ -242,7 +230,7 @@ class ModelPolicy:
         S = self.cfg.image_size
         imgs = np.stack([data.resize_image(obs[k], S) for k in ("agentview_image", "wrist_image")])  # (2, S, S, 3)
         images = torch.from_numpy(imgs).permute(0, 3, 1, 2).float().div(255.0)[None]  # (1, n_cam, 3, S, S)
-        state = self.norm.normalize(data.STATE_KEY, torch.from_numpy(np.asarray(obs["state"], np.float32)))  # (8,)
+        state = self.norm.normalize(lerobot.STATE_KEY, torch.from_numpy(np.asarray(obs["state"], np.float32)))  # (8,)
         return {"images": images.to(self.device), "state": state[None].to(self.device),  # (1, state_dim)
                 "lang_tokens": self.lang[0], "lang_mask": self.lang[1]}
 
@@ -251,9 +239,9 @@ class ModelPolicy:
             noise = torch.randn((1, self.cfg.chunk_size, self.cfg.action_dim), generator=self.gen)
             z = torch.randn((1, self.cfg.latent_dim), generator=self.gen).to(self.device) \
                 if self.latent == "prior" else None  # None: the paper's z = 0
-            chunk = self.policy.sample_actions(self.batch(obs), noise=noise.to(self.device),
+            chunk = self.policy.sample_actions(self.batch(obs), eps=noise.to(self.device),
                                                num_steps=self.num_steps, z=z)  # (1, chunk, action_dim)
-            chunk = self.norm.unnormalize(data.ACTION_KEY, chunk[0].float().cpu()).clamp(-1.0, 1.0)
+            chunk = self.norm.unnormalize(lerobot.ACTION_KEY, chunk[0].float().cpu()).clamp(-1.0, 1.0)
             if self.binary_gripper:  # a command between -1 and 1 half-opens the fingers; its sign decides instead
                 chunk[:, -1] = torch.where(chunk[:, -1] > 0, 1.0, -1.0)
             self.queue.extend(chunk[: self.n_action_steps].numpy())
@@ -293,15 +281,15 @@ class FaultyEnv:
 def demo_seeds(path: str, episodes_per_task: int, layouts: str) -> dict:
     """{(suite, task_id): [layout seed of each of its first episodes_per_task recordings]} from a tabletop dataset."""
     try:
-        ds = data.LeRobotDataset(path)
+        ds = lerobot.LeRobotDataset(path)
     except Exception as e:
         raise SystemExit(f"--demo_layouts {path}: cannot read a LeRobot dataset there ({type(e).__name__}: {e})")
     meta = ds.episodes
     if not meta or "seed" not in meta[0]:
         raise SystemExit(f"--demo_layouts {path}: its episodes record no 'seed' (not a tabletop recording)")
-    if data.recorded_layouts(ds.info) != layouts:
-        raise SystemExit(f"--demo_layouts {path}: recorded on layouts={data.recorded_layouts(ds.info)!r}, the run uses "
-                         f"--layouts {layouts}: pass the dataset's, so that its seeds replay its layouts")
+    if record.recorded_layouts(ds.info) != layouts:
+        raise SystemExit(f"--demo_layouts {path}: recorded on layouts={record.recorded_layouts(ds.info)!r}, the run "
+                         f"uses --layouts {layouts}: pass the dataset's, so that its seeds replay its layouts")
     n_train = len(data.split_episodes(len(meta), 0.1)[0])  # lfm.py's default split
     out, late = {}, 0
     for ep in meta:  # sorted by episode_index
@@ -502,7 +490,7 @@ def distributed() -> tuple[int, int]:
     return torch.distributed.get_rank(), world
 
 
-def evaluate(cfg: EvalConfig) -> list[dict]:
+def run_episodes(cfg: EvalConfig) -> list[dict]:
     """All episodes of the run: sharded over torchrun ranks, each shard over local workers, gathered everywhere."""
     rank, world = distributed()
     mine = run_local(cfg, make_jobs(cfg)[rank::world], desc=f"eval[{rank}/{world}]" if world > 1 else "eval")
@@ -561,7 +549,7 @@ def main(argv: list[str] | None = None) -> dict | None:
     if any(s in LIBERO_STEP_LIMITS for s in expand_suites(cfg.suite)):
         import_libero()
     t0 = time.perf_counter()
-    results = evaluate(cfg)
+    results = run_episodes(cfg)
     wall = time.perf_counter() - t0
     rank, world = distributed()
     if world > 1:
@@ -589,15 +577,7 @@ def main(argv: list[str] | None = None) -> dict | None:
 
 
 def parse_args(argv: list[str] | None = None) -> EvalConfig:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    comments = re.findall(r"^    (\w+): [^#\n]*#\s*(.*)$", inspect.getsource(EvalConfig), re.M)  # (field, comment)
-    helps = {name: text.replace("%", "%%") for name, text in comments}
-    for f in dataclasses.fields(EvalConfig):
-        if f.type in ("bool", bool):
-            p.add_argument(f"--{f.name}", action="store_true", help=helps.get(f.name))
-        else:
-            p.add_argument(f"--{f.name}", type=type(f.default), default=f.default, help=helps.get(f.name))
-    return EvalConfig(**vars(p.parse_args(argv)))
+    return runtime.parse(EvalConfig, argv, doc=__doc__)[0]
 
 
 if __name__ == "__main__":

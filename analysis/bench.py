@@ -1,4 +1,4 @@
-"""Speed and memory of the XS-VLA policy (issue 3, "Performance"): parameters, one action chunk, one train step.
+"""Speed and memory of the XS-VLA policy: parameters, one action chunk, one train step.
 
 chunk_latency_s: one chunk at batch 1 -- prefix encoded once plus all `num_steps` Euler steps of the expert -- in
 fp32, under bf16 autocast, and with the weights cast to bf16 once ("bf16_weights", the deployment form; the
@@ -23,10 +23,12 @@ from contextlib import nullcontext
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+import numpy as np
 import torch
 
-from xsvla import backbone
+import csd
 import model as M
+from xsvla import backbone, runtime
 
 
 @dataclass
@@ -43,11 +45,7 @@ class BenchConfig:
 
 
 def parse_args(argv=None) -> BenchConfig:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in fields(BenchConfig):
-        kw = dict(type=M.flag_bool, nargs="?", const=True) if f.type in (bool, "bool") else dict(type=type(f.default))
-        parser.add_argument(f"--{f.name}", default=f.default, **kw)
-    return BenchConfig(**vars(parser.parse_args(argv)))
+    return runtime.parse(BenchConfig, argv, doc=__doc__)[0]
 
 
 def make_batch(policy, B: int, device):
@@ -82,13 +80,13 @@ def cpu_name() -> str:
     cpuinfo = Path("/proc/cpuinfo")
     models = re.findall(r"^model name\s*:\s*(.+)$", cpuinfo.read_text(), re.M) if cpuinfo.is_file() else []
     model = models[0].strip() if models else platform.processor() or "unknown"
-    bf16 = "yes" if M.cpu_bf16_matmul() else "no"
+    bf16 = "yes" if runtime.cpu_bf16_matmul() else "no"
     return f"cpu ({model}; {torch.backends.cpu.get_cpu_capability()}; bf16 matmul {bf16})"
 
 
 def chunk_bf16(policy, batch: dict, noise, device):
     with torch.autocast(device.type, dtype=torch.bfloat16):  # casts inputs to match the bf16 weights
-        return policy.sample_actions(batch, noise=noise)
+        return policy.sample_actions(batch, eps=noise)
 
 
 def matmul_tflops(device) -> dict:
@@ -105,9 +103,6 @@ def csd_step_s(name: str, batch: int, repeats: int, device) -> tuple[dict, int]:
     """Stage 1's train step, as csd.py runs it, per precision: a student of the named tiny geometry (its tokenizer
     taught the prompts, as csd.py's is), a batch of random camera images, half with the training prompt and half
     with App. B's (the tiny presets' eval_prompt_frac 0.5), and a label; L_CSD, backward, AdamW. -> ({prec: s}, T)."""
-    import numpy as np
-
-    import csd
     if name not in backbone.TINY_GEOMETRIES:
         raise SystemExit(f"--csd {name!r}: expected one of {', '.join(backbone.TINY_GEOMETRIES)} (a paper-size student "
                          "needs its hub processor)")
@@ -155,7 +150,7 @@ def main():
     for precision in ("fp32", "bf16"):
         def chunk():
             with autocast(precision, device):
-                return policy.sample_actions(one, noise=noise)
+                return policy.sample_actions(one, eps=noise)
         latency[precision] = round(timed(chunk, bc.repeats, device), 4)
         print(f"chunk latency {precision}: {latency[precision]:.4f} s ({policy.cfg.num_steps} Euler steps)")
     train = {}

@@ -1,12 +1,12 @@
 """Does the CVAE latent of Latent Flow Matching organise the demonstrators? A linear probe and a 2-D projection.
 
-What the paper does not measure (issue 7): the embedded demonstrations come from three scripted operators
+What the paper does not measure: the embedded demonstrations come from three scripted operators
 (tabletop.EXPERT_STYLES: left_low_fast, right_mid, top_high_slow; each episode's style is in the episodes
 metadata, `operator_style`). If the posterior q(z | A, c) encodes "how to move", its means mu should tell the
 operators apart. This script measures that on episodes the policy never trained on.
 
 Method (numbered as it runs):
-  1. The policy is loaded with model.XSVLA.from_pretrained; a checkpoint trained with --no_latent has no CVAE
+  1. The policy is loaded with model.load_policy; a checkpoint trained with --no_latent has no CVAE
      and stops with one message. State and action chunks are normalised with the checkpoint's own stats
      (policy.stats, keyed by feature name), as lfm.py trained it; the state/action keys, the dataset (unless
      --dataset is given) and holdout_frac come from the checkpoint's train_config.
@@ -62,6 +62,8 @@ from tqdm import tqdm
 
 import data
 import model
+from sim import record
+from xsvla import lerobot, runtime
 
 STYLE_COLOURS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14), (23, 190, 207)]
 
@@ -100,10 +102,7 @@ def load_policy(ckpt: str) -> tuple[model.XSVLA, dict]:
     if not meta["xsvla"].get("use_latent", True):
         raise SystemExit(f"latent_probe.py: --ckpt {ckpt}: use_latent=False (trained with --no_latent): "
                          f"it has no CVAE, so there is no latent to probe")
-    policy = model.XSVLA.from_pretrained(ckpt, device="cpu").eval()
-    if not policy.stats:
-        raise SystemExit(f"latent_probe.py: --ckpt {ckpt}: no stats.json, so state and actions cannot be "
-                         f"normalised as in training")
+    policy = model.load_policy(ckpt).eval()
     return policy, meta.get("train_config") or {}
 
 
@@ -125,7 +124,7 @@ def is_other_recording(dataset: str, trained_on: str | None) -> bool:
     return not same(dataset, trained_on)
 
 
-def episode_styles(ds: data.LeRobotDataset, episodes: list[int], key: str) -> list[str]:
+def episode_styles(ds: lerobot.LeRobotDataset, episodes: list[int], key: str) -> list[str]:
     """The operator style of each episode position, from the episodes metadata."""
     have = sorted(set().union(*(e.keys() for e in ds.episodes)))
     missing = [ds.episodes[p]["episode_index"] for p in episodes if ds.episodes[p].get(key) is None]
@@ -291,17 +290,17 @@ def summary(res: dict) -> str:
             f"components explain {100 * sum(res['explained_variance']):.1f} % of its variance ({res['png']}).")
 
 
-def open_data(cfg: ProbeConfig, policy, tc: dict) -> tuple[data.LeRobotDataset, str, str]:
+def open_data(cfg: ProbeConfig, policy, tc: dict) -> tuple[lerobot.LeRobotDataset, str, str]:
     """The dataset (--dataset, else the checkpoint's) and the state/action keys the checkpoint trained on."""
-    state_key, action_key = tc.get("state_key", data.STATE_KEY), tc.get("action_key", data.ACTION_KEY)
+    state_key, action_key = tc.get("state_key", lerobot.STATE_KEY), tc.get("action_key", lerobot.ACTION_KEY)
     for key in (state_key, action_key):
         if key not in policy.stats:
             raise SystemExit(f"latent_probe.py: --ckpt {cfg.ckpt}: no normalisation stats for '{key}' "
                              f"(have: {sorted(policy.stats)})")
     try:
-        ds = data.LeRobotDataset(cfg.dataset or tc.get("dataset") or data.DEFAULT_DATASET,
+        ds = lerobot.LeRobotDataset(cfg.dataset or tc.get("dataset") or record.DEFAULT_DATASET,
                                  required_features=[state_key, action_key])
-    except data.DatasetError as e:
+    except lerobot.DatasetError as e:
         raise SystemExit(f"latent_probe.py: {e}") from None
     return ds, state_key, action_key
 
@@ -376,12 +375,7 @@ def write_results(res: dict, out: Path):
 
 
 def parse_args(argv: list[str] | None = None) -> ProbeConfig:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    comments = re.findall(r"^    (\w+): [^#\n]*#\s*(.*)$", inspect.getsource(ProbeConfig), re.M)  # (field, comment)
-    helps = {name: text.replace("%", "%%") for name, text in comments}
-    for f in dataclasses.fields(ProbeConfig):
-        p.add_argument(f"--{f.name}", type=type(f.default), default=f.default, help=helps.get(f.name))
-    return ProbeConfig(**vars(p.parse_args(argv)))
+    return runtime.parse(ProbeConfig, argv, doc=__doc__)[0]
 
 
 if __name__ == "__main__":

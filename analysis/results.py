@@ -1,4 +1,4 @@
-"""The README's results section, regenerated from the JSON files under results/ by one command.
+"""results/RESULTS.md, results/success.png and the README's headline table, regenerated from results/*.json.
 
 Reads (every input optional: a missing file is a row or line marked "not run"; a malformed one stops the run with
 a one-line message naming the file, before anything is written):
@@ -13,7 +13,7 @@ a one-line message naming the file, before anything is written):
           csd_only.json    lfm.py --init csd.ckpt --no_latent
           xsvla.json       csd.py; lfm.py --init csd.ckpt                               the README pipeline
         Any other *.json (a reduced or longer budget, e.g. xsvla_3h.json) follows under its file stem.
-    results/csd/<name>/results.json   `python csd.py --eval CKPT --eval_out results/csd/<name>` (csd_eval.py), with its
+    results/csd/<name>/results.json   `python -m analysis.csd_eval --ckpt CKPT --eval_out results/csd/<name>` (csd_eval.py), with its
         confusion_{natural,balanced}.png beside it; "default" first.
     results/latent/latent.json        latent_probe.py: probe_accuracy, chance, majority, n_train, n_test
         [, state_only_accuracy, checkpoint, command], with latent.png beside it; results/latent_*/latent.json
@@ -22,11 +22,9 @@ Writes:
     results/RESULTS.md                the tables under a "# Results" title (also printed to stdout)
     results/success.png               success per suite, one row per run on all four suites: rate and 95 % Wilson
                                       interval (PIL)
-    README.md                         the text between <!-- results:begin --> and <!-- results:end --> (the same
-                                      tables, links relative to the README, except that the closed-loop tables keep
-                                      the runs on all four suites, and of the CSD checkpoints only results/csd/default
-                                      and the best natural micro keep their full App. B tables, the rest their
-                                      summary row); without the markers it is left alone
+    README.md                         the text between <!-- results:begin --> and <!-- results:end -->: the paper's
+                                      rows only (the anchors and Table 2's ablation), the figure and a link to
+                                      RESULTS.md; without the markers it is left alone
 
 The results JSON's format (what `sim_eval.py --json` writes) is sim/results_format.py's.
 
@@ -60,8 +58,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from analysis.claims import CLAIMS
-from analysis.csd_report import code, csd_md, pct, readme_detail, table
+from analysis.csd_report import code, csd_md, pct, table
 from sim.results_format import GRASP_STAGES, NUM, REACHED, check_schema, validate_results, wilson
+from xsvla import runtime
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 VARIANTS = {  # file stem -> row label: the anchors, then the paper's ablation order (Table 2)
@@ -339,7 +338,7 @@ def claims_md(runs: list[Run]) -> list[str]:
                      f"{ca} vs {cb}, {overlap} ({paper})")
     bar = [r.stem for r in runs if r.d and r.d["config"]["checkpoint"] and "Avg" in rates(r.d)
            and rates(r.d)["Avg"][0] >= 0.8 and min(v[0] for v in rates(r.d).values()) >= 0.6]
-    return [*lines, f"- issue 7's bar (average >= 80 %, every suite >= 60 %): met by {', '.join(bar) or 'no row'}", ""]
+    return [*lines, f"- the project's bar (average >= 80 %, every suite >= 60 %): met by {', '.join(bar) or 'no row'}", ""]
 
 
 def latent_md(latents: list[tuple[Path, dict]], link) -> list[str]:
@@ -411,37 +410,46 @@ def four_suites(r: Run) -> bool:
     return r.d is None or len(columns(r.d)) == len(COLUMNS)
 
 
-def render(runs, csd, latent, results_dir: Path, base: Path, detail=lambda path, res: True, keep=lambda r: True) -> str:
-    """The results markdown; links relative to base (the folder of the file it goes into); `detail` picks the CSD
-    checkpoints whose full tables it holds (the others: their summary row), `keep` the runs in its closed-loop
-    tables (the claim lines read every run)."""
+def readme_md(runs, results_dir: Path, base: Path) -> str:
+    """The README's one table: the paper's rows (the anchors and Table 2's ablation, 10 episodes per task on all
+    four suites), the figure, and where the rest is; links relative to base (the README's folder)."""
     link = lambda p: Path(os.path.relpath(p, base)).as_posix()
-    shown = [r for r in runs if keep(r)]
-    left = [r for r in runs if r.d and not keep(r)]
-    elsewhere = [f"{len(left)} more run{'s' * (len(left) != 1)} on fewer suites (the spatial-suite studies): "
-                 f"[results/RESULTS.md]({link(results_dir / 'RESULTS.md')}).", ""] if left else []
+    rest = sum(1 for r in runs if r.d and r.stem not in VARIANTS)
+    return "\n".join([
+        f"<!-- generated by `python -m analysis.results` from {results_dir.as_posix()}/; edit the JSON, not this text -->", "",
+        "Success % [95 % Wilson interval] on the embedded tabletop suites, 10 episodes per task.", "",
+        *ablation_md([r for r in runs if r.stem in VARIANTS]),
+        f"![success per suite and variant]({link(results_dir / 'success.png')})", "",
+        f"Every table (failure reasons, approach and grasp analysis, the claims, App. B's CSD diagnostics, the latent "
+        f"probe, how each row was produced) and {rest} more run{'s' * (rest != 1)}: "
+        f"[results/RESULTS.md]({link(results_dir / 'RESULTS.md')}).", ""])
+
+
+def render(runs, csd, latent, results_dir: Path, base: Path) -> str:
+    """results/RESULTS.md: every table; links relative to base (the folder of the file it goes into)."""
+    link = lambda p: Path(os.path.relpath(p, base)).as_posix()
     return "\n".join([
         f"<!-- generated by `python -m analysis.results` from {results_dir.as_posix()}/; edit the JSON, not this text -->", "",
         "### Closed-loop success on the embedded tabletop suites", "",
         "Success % [95 % Wilson interval]; 10 episodes per task unless the episodes column says otherwise.", "",
-        *ablation_md(shown), *elsewhere,
+        *ablation_md(runs),
         f"![success per suite and variant]({link(results_dir / 'success.png')})", "",
-        "### Why episodes fail (fractions of the failed episodes, all suites pooled)", "", *failures_md(shown),
+        "### Why episodes fail (fractions of the failed episodes, all suites pooled)", "", *failures_md(runs),
         "### Where the gripper went first (grounding: was the named object the first one approached?)", "",
         "An object counts as reached when the gripper is within 3 cm of its center horizontally (7 cm for push "
         "tasks) and lowered below pregrasp height; the closest approach is measured while lowered.", "",
-        *approach_md(shown),
+        *approach_md(runs),
         "How far the grasp of the named object (the first sub-task's) got, in the pick tasks (all but push): lowered "
         "within 3 cm of it, the gripper commanded closed there, both fingers on its sides (fingers closed on its top "
         "face touch it too and do not count), lifted 2.5 cm; \"let go first\": the gripper was commanded open "
         "while it pinched the object, before ever lifting it. The expert grasps with the eef 5 cm above the "
         "object's base, centred on it; the offset at the first pinch is the eef's horizontal distance from the "
-        "object's center (files written since it was recorded).", "", *grasp_md(shown),
+        "object's center (files written since it was recorded).", "", *grasp_md(runs),
         "### Paper, LIBERO — a different benchmark (Tables 1 and 2)", "", *paper_md(),
         "### Claims, embedded suite against the paper", "", *claims_md(runs),
-        "### CSD diagnostics (App. B) beside the paper's", "", *csd_md(csd, link, detail),
+        "### CSD diagnostics (App. B) beside the paper's", "", *csd_md(csd, link),
         "### Latent analysis (not in the paper)", "", *latent_md(latent, link),
-        "### How each row was produced", "", *provenance_md(shown, link)])
+        "### How each row was produced", "", *provenance_md(runs, link)])
 
 
 # ----------------------------------------------------------------------------- figure
@@ -509,16 +517,12 @@ def main(argv: list[str] | None = None) -> str:
     print(f"tables -> {root / 'RESULTS.md'}, figure -> {root / 'success.png'}")
     if cfg.readme:
         readme = Path(cfg.readme)
-        update_readme(readme, render(runs, csd, latent, root, readme.parent, readme_detail(csd), four_suites))
+        update_readme(readme, readme_md(runs, root, readme.parent))
     return body
 
 
 def parse_args(argv: list[str] | None = None) -> ResultsConfig:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    helps = dict(re.findall(r"^    (\w+): [^#\n]*#\s*(.*)$", inspect.getsource(ResultsConfig), re.M))
-    for f in dataclasses.fields(ResultsConfig):
-        p.add_argument(f"--{f.name}", type=str, default=f.default, help=helps.get(f.name, "").replace("%", "%%"))
-    return ResultsConfig(**vars(p.parse_args(argv)))
+    return runtime.parse(ResultsConfig, argv, doc=__doc__)[0]
 
 
 if __name__ == "__main__":

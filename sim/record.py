@@ -42,8 +42,51 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from data import (ACTION_KEY, DEFAULT_DATASET, DEFAULT_EPISODES_PER_TASK, FPS, LIBERO_IMAGE_KEYS, STATE_KEY,
-                  TARGET_CENTER_KEY, TARGET_VISIBLE_KEY, DatasetWriter, encode_png, tabletop_features)
+from sim import expert, tabletop
+from sim.tabletop import EXPERT_STYLES
+from xsvla import runtime
+from xsvla.lerobot import (ACTION_KEY, FPS, INDEX_KEYS, LIBERO_IMAGE_KEYS, STATE_KEY, TARGET_CENTER_KEY,
+                           TARGET_VISIBLE_KEY, DatasetWriter, encode_png)
+
+DEFAULT_DATASET = "demos/tabletop"  # relative to the current dir; the embedded dataset (gitignored)
+DEFAULT_EPISODES_PER_TASK = 10
+STATE_NAMES = ["eef_x", "eef_y", "eef_z", "axis_angle_x", "axis_angle_y", "axis_angle_z", "finger_l", "finger_r"]
+ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
+
+
+def tabletop_features(image_size: int) -> dict:
+    """info.json features of a recorded tabletop dataset (index columns included)."""
+    img = {"dtype": "image", "shape": [image_size, image_size, 3], "names": ["height", "width", "channel"]}
+    feats = {
+        LIBERO_IMAGE_KEYS[0]: dict(img), LIBERO_IMAGE_KEYS[1]: dict(img),
+        STATE_KEY: {"dtype": "float32", "shape": [8], "names": STATE_NAMES},
+        ACTION_KEY: {"dtype": "float32", "shape": [7], "names": ACTION_NAMES},
+        TARGET_CENTER_KEY: {"dtype": "float32", "shape": [2], "names": ["x", "y"]},
+        TARGET_VISIBLE_KEY: {"dtype": "bool", "shape": [1], "names": None},
+    }
+    for k in INDEX_KEYS:
+        feats[k] = {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None}
+    return feats
+
+
+def recorded_layouts(info: dict) -> str | None:
+    """The layout protocol (tabletop.LAYOUTS) a dataset's meta/info.json records: its "layouts" key; "random" for a
+    tabletop recording made before the protocols had names (they all used it); None for any other dataset."""
+    return info.get("layouts", "random" if "tabletop" in info else None)
+
+
+def ensure_embedded_dataset(path: str | Path = DEFAULT_DATASET) -> Path:
+    """The embedded tabletop dataset at path, recorded with the defaults if it is missing."""
+    path = Path(path)
+    if (path / "meta/info.json").exists():
+        layouts = recorded_layouts(json.loads((path / "meta/info.json").read_text()))
+        if layouts != "libero":
+            raise SystemExit(f"embedded dataset {path} was recorded on layouts={layouts!r}, the defaults use 'libero': "
+                             f"delete it to re-record, or pass it with --dataset to train on it anyway")
+        return path
+    print(f"embedded dataset {path} is missing: recording it with the defaults (a few minutes)")
+    return record(str(path))
+
 
 @dataclass
 class RecordConfig:
@@ -61,9 +104,8 @@ class RecordConfig:
 
     def __post_init__(self):
         self.style_ids()  # fail on a bad name before anything is recorded
-        from sim.tabletop import LAYOUTS
-        if self.layouts not in LAYOUTS:
-            raise ValueError(f"layouts must be one of {', '.join(LAYOUTS)}, got {self.layouts!r}")
+        if self.layouts not in tabletop.LAYOUTS:
+            raise ValueError(f"layouts must be one of {', '.join(tabletop.LAYOUTS)}, got {self.layouts!r}")
         if self.episodes_per_task < 1:
             raise ValueError(f"episodes_per_task must be >= 1, got {self.episodes_per_task}")
         if self.image_size < 16:
@@ -75,7 +117,6 @@ class RecordConfig:
 
     def style_ids(self) -> tuple[int, ...]:
         """--styles as operator ids; "all" = every style (the default multi-operator recording)."""
-        from sim.tabletop import EXPERT_STYLES
         if self.styles == "all":
             return tuple(range(len(EXPERT_STYLES)))
         ids = []
@@ -128,8 +169,6 @@ def close_envs(envs) -> None:
 
 def _record_one(job: dict) -> dict:
     """Run one scripted demonstration; frames hold PNG bytes (encoded here, in the worker)."""
-    from sim import expert
-    from sim import tabletop
     key = (job["suite"], job["task_id"], job["image_size"], job["layouts"])
     if key not in _ENVS:
         _ENVS[key] = tabletop.make_env(job["suite"], job["task_id"], image_size=job["image_size"],
@@ -163,7 +202,6 @@ def _record_one(job: dict) -> dict:
 def record_jobs(cfg: RecordConfig) -> list[dict]:
     """Episodes in recording order: repetition-major, so every task recurs every 40 episodes
     and the held-out tail of split_episodes covers every task; styles rotate across both."""
-    from sim import tabletop
     suites = list(tabletop.SUITES) if cfg.suite == "all" else [cfg.suite]
     bad = [s for s in suites if s not in tabletop.SUITES]
     if bad:
@@ -188,7 +226,6 @@ def record(out: str = DEFAULT_DATASET, suite: str = "all", tasks: str = "",
            styles: str = "all",
            action_noise: float = 0.0, grasp_jitter: float = 0.0, layouts: str = "libero") -> Path:
     """Record scripted multi-style demonstrations into a LeRobot v3.0 dataset; keep successes only."""
-    from sim import tabletop
     cfg = RecordConfig(out, suite, tasks, episodes_per_task, seed, workers, image_size, styles, action_noise,
                        grasp_jitter, layouts)
     out_path = Path(cfg.out)
@@ -222,7 +259,7 @@ def record(out: str = DEFAULT_DATASET, suite: str = "all", tasks: str = "",
     writer.close()
     info_path = tmp / "meta/info.json"
     info = json.loads(info_path.read_text())
-    info["layouts"] = cfg.layouts  # data.recorded_layouts reads it
+    info["layouts"] = cfg.layouts  # recorded_layouts reads it
     info["tabletop"] = {**dataclasses.asdict(cfg), "attempted": len(jobs), "discarded": discarded}
     info_path.write_text(json.dumps(info, indent=4))
     if out_path.exists():
@@ -235,12 +272,9 @@ def record(out: str = DEFAULT_DATASET, suite: str = "all", tasks: str = "",
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    for f in dataclasses.fields(RecordConfig):
-        parser.add_argument(f"--{f.name}", type=type(f.default), default=f.default)
-    args = parser.parse_args(argv)
+    cfg, _ = runtime.parse(RecordConfig, argv, doc=__doc__)
     try:
-        record(**vars(args))
+        record(**dataclasses.asdict(cfg))
     except ValueError as e:
         raise SystemExit(f"record.py: {e}") from None
 

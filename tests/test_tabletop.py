@@ -134,7 +134,7 @@ def test_bad_layouts_is_one_clear_error():
     with pytest.raises(ValueError, match="layouts must be one of"):
         T.sample_layout(T.SUITES["tabletop_goal"][0], np.random.default_rng(0), "fixed")
     with pytest.raises(SystemExit, match="--layouts must be one of libero, random"):
-        T.main(["--expert", "--layouts", "fixed"])
+        E.main(["--expert", "--layouts", "fixed"])
 
 
 @pytest.mark.parametrize("layouts", T.LAYOUTS)
