@@ -108,6 +108,7 @@ class TrainConfig:
     warmup_steps: int | None = None  # linear lr warmup; None = preset (paper 1,000 [SmolVLA]; tiny 100)
     weight_decay: float | None = None  # AdamW weight decay; None = preset (paper 1e-10 [SmolVLA]; tiny 1e-2)
     grad_clip: float = 10.0  # max global grad norm (SmolVLA)
+    flow_samples: int = 1  # (tau, eps) draws per encoded prefix, loss their mean (XSVLA.forward) [silent; SmolVLA 1]
     random_shift: int = 0  # stage-2 image augmentation: random shift of up to N px per image (paper silent, SmolVLA 0)
     kl_weight: float | None = None  # lambda_KL after warmup; None = preset (3e-3 [silent; this repo's choice])
     kl_warmup_steps: int | None = None  # lambda_KL linear warmup; None = preset (paper 10,000; tiny steps/16)
@@ -134,6 +135,8 @@ class TrainConfig:
             raise ValueError(f"--random_shift {self.random_shift}: expected a number of pixels >= 0")
         if not 0.0 <= self.holdout_frac < 1.0:
             raise ValueError(f"--holdout_frac {self.holdout_frac}: expected a value in [0, 1)")
+        if self.flow_samples < 1:
+            raise ValueError(f"--flow_samples {self.flow_samples}: expected a positive integer")
 
     def resolved(self) -> "TrainConfig":
         """Fill every None: an explicit flag wins, then --smoke's small budget, then the preset."""
@@ -359,7 +362,7 @@ class Trainer:
         torch.manual_seed(runtime.step_seed(cfg.seed, step, self.rank))
         batch["images"] = augment.random_shift(batch["images"], cfg.random_shift)
         with self.autocast():
-            loss, m = self.net(batch, kl_weight=klw)
+            loss, m = self.net(batch, kl_weight=klw, flow_samples=self.cfg.flow_samples)
         vals = torch.stack([loss.detach().float(), m["flow_loss"].detach().float(),
                             m["kl"].detach().float() if "kl" in m else torch.zeros((), device=loss.device)])
         if self.world > 1:

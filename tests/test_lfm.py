@@ -143,6 +143,16 @@ def test_no_latent_loss_is_the_flow_loss(dataset, tmp_path):
         assert m["kl"] == 0.0 and m["loss"] == m["flow_loss"]
 
 
+def test_flow_samples_train_and_are_recorded(dataset, tmp_path):
+    out = tmp_path / "k4.ckpt"
+    run(dataset, out, "--no_latent", "--steps", "2", "--flow_samples", "4")
+    raw = json.loads((out / "config.json").read_text())
+    assert raw["train_config"]["flow_samples"] == 4 and raw["train_config"]["data_layouts"] is None  # not tabletop
+    assert all(math.isfinite(m["flow_loss"]) for m in train_lines(out))
+    with pytest.raises(SystemExit, match="--flow_samples 0: expected a positive integer"):
+        run(dataset, tmp_path / "k0.ckpt", "--flow_samples", "0")
+
+
 def test_random_shift_changes_the_training_images_and_repeats_under_a_seed(dataset, straight, tmp_path):
     a, b = tmp_path / "a.ckpt", tmp_path / "b.ckpt"
     for out in (a, b):
