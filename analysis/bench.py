@@ -3,8 +3,9 @@
 chunk_latency_s: one chunk at batch 1 -- prefix encoded once plus all `num_steps` Euler steps of the expert -- in
 fp32, under bf16 autocast, and with the weights cast to bf16 once ("bf16_weights", the deployment form; the
 action head stays fp32 in both bf16 modes). train_step_s: forward + backward + AdamW step at `--batch 8`, both
-precisions. `--csd tiny64w` adds csd_train_step_s: stage 1's student step (csd.py's batch of 16 images, its two
-prompts and a label), both precisions. matmul_tflops and load_avg_1min say how busy the machine was while timing.
+precisions, and in fp32 with `--flow_samples` (tau, eps) draws per encoded prefix; train_throughput turns each
+into frames (prefixes) and flow-matching draws per second. `--csd tiny64w` adds csd_train_step_s: stage 1's student
+step (csd.py's batch of 16 images, its two prompts and a label), both precisions. matmul_tflops and load_avg_1min say how busy the machine was while timing.
 Random weights (`pretrained=False`), so `--preset paper` needs no download. The last line printed is one JSON
 object.
 
@@ -39,6 +40,7 @@ class BenchConfig:
     batch: int = 8            # train-step batch size
     repeats: int = 5          # timed repeats after one warm-up; the median is reported
     train: bool = True        # also time the train step
+    flow_samples: int = 4     # and the fp32 train step with this many (tau, eps) draws per prefix (lfm.py --flow_samples)
     csd: str = ""             # also time a CSD student step for this tiny geometry (csd.py's batch; e.g. tiny64w)
     csd_batch: int = 16       # that step's batch (the tiny CSD presets' 16)
     seed: int = 0             # weights, inputs
@@ -153,20 +155,25 @@ def main():
                 return policy.sample_actions(one, eps=noise)
         latency[precision] = round(timed(chunk, bc.repeats, device), 4)
         print(f"chunk latency {precision}: {latency[precision]:.4f} s ({policy.cfg.num_steps} Euler steps)")
-    train = {}
+    train, throughput = {}, {}
     if bc.train:
         policy.train()
         batch = make_batch(policy, bc.batch, device)
         opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-5)
-        for precision in ("fp32", "bf16"):
+        for precision, k in (("fp32", 1), ("bf16", 1), ("fp32", bc.flow_samples)):
             def step():
                 with autocast(precision, device):
-                    loss, _ = policy(batch, kl_weight=1e-3)
+                    loss, _ = policy(batch, kl_weight=1e-3, flow_samples=k)
                 loss.backward()
                 opt.step()
                 opt.zero_grad(set_to_none=True)
-            train[precision] = round(timed(step, max(1, bc.repeats // 2), device), 4)
-            print(f"train step {precision} (batch {bc.batch}): {train[precision]:.4f} s")
+            key = precision if k == 1 else f"{precision}_flow_samples_{k}"
+            train[key] = round(timed(step, max(1, bc.repeats // 2), device), 4)
+            # samples/s: frames (prefixes encoded) and flow-matching draws (tau, eps) per second
+            throughput[key] = {"frames_per_s": round(bc.batch / train[key], 1),
+                               "flow_draws_per_s": round(bc.batch * k / train[key], 1)}
+            print(f"train step {key} (batch {bc.batch}): {train[key]:.4f} s; {throughput[key]['frames_per_s']} "
+                  f"frames/s, {throughput[key]['flow_draws_per_s']} flow draws/s")
     # bf16 weights: the deployment form on a bf16-capable CPU/GPU -- the autocast above re-casts every weight at
     # every call; here they are cast once (the action head stays fp32, as in training). Measured last because it
     # changes the model in place.
@@ -185,7 +192,8 @@ def main():
             else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
     print(json.dumps({"preset": bc.preset, "params_total": n_total, "params_trainable": n_train,
-                      "chunk_latency_s": latency, "train_step_s": train, "batch": bc.batch,
+                      "chunk_latency_s": latency, "train_step_s": train, "train_throughput": throughput,
+                      "batch": bc.batch,
                       "peak_memory_mb": round(peak, 1), "device": name, "threads": torch.get_num_threads(),
                       "num_steps": policy.cfg.num_steps, "chunk_size": policy.cfg.chunk_size,
                       **extra, "matmul_tflops": calibration, "load_avg_1min": round(os.getloadavg()[0], 2)}))
