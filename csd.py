@@ -48,11 +48,9 @@ without padding the training prompt's rows to App. B's longer prompt).
 """
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import json
-import math
 import os
 import re
 import shutil

@@ -52,7 +52,6 @@ Choices where the paper is silent (named, with their source):
 import contextlib
 import dataclasses
 import json
-import math
 import os
 import shutil
 import sys

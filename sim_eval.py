@@ -59,14 +59,11 @@ Run:
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import inspect
 import json
 import multiprocessing as mp
 import multiprocessing.util
 import os
-import re
 import signal
 import sys
 import time

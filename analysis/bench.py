@@ -11,7 +11,6 @@ object.
 Run: python -m analysis.bench --preset tiny      python -m analysis.bench --preset paper --repeats 3
      python -m analysis.bench --preset tiny --csd tiny64w
 """
-import argparse
 import json
 import os
 import platform
@@ -20,7 +19,7 @@ import resource
 import statistics
 import time
 from contextlib import nullcontext
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np

@@ -22,7 +22,6 @@ grasps or a reaction to states the demonstrations never show. Method (numbered a
     python -m analysis.grasp_probe --ckpt runs/spatial100.ckpt --dataset demos/spatial100 --dz 0.03 --json probe.json
     python -m analysis.grasp_probe --ckpt runs/spatial100.ckpt --dataset demos/spatial100 --handover 0.03
 """
-import argparse
 import dataclasses
 import json
 from dataclasses import dataclass

@@ -47,11 +47,8 @@ Method (numbered as it runs):
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import inspect
 import json
-import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path

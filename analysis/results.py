@@ -46,9 +46,7 @@ Run:
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import inspect
 import json
 import math
 import os

@@ -9,7 +9,6 @@ Run (also the env's task list and speed bench):
     python -m sim.expert --expert --suite all --episodes 5 --seed 0
     python -m sim.expert --bench
 """
-import argparse
 import dataclasses
 import json
 import time

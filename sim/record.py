@@ -28,7 +28,6 @@ Default 0: centred, the recording behind the README's default figures.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import multiprocessing as mp

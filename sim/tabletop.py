@@ -35,10 +35,8 @@ Run (the CLI lives in expert.py, which drives this env):
     python -m sim.expert --expert --suite all --episodes 5 --seed 0
     python -m sim.expert --bench
 """
-import dataclasses
 import os
 import weakref
-from dataclasses import dataclass
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 import gymnasium
