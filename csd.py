@@ -171,9 +171,9 @@ def auto_preset(given: dict) -> str:
     return ("tiny" if given.get("vlm", "tiny") in backbone.TINY_GEOMETRIES else "paper") if preset == "auto" else preset
 
 
-def parse_config(argv=None, cls=None, doc: str = __doc__) -> tuple[CSDConfig, dict]:
+def parse_config(argv=None, cls=None, doc: str = __doc__, presets=PRESETS) -> tuple[CSDConfig, dict]:
     """CSDConfig (or a subclass: analysis/csd_eval.py's) from flat flags; the preset fills what was not given."""
-    cfg, given = runtime.parse(cls or CSDConfig, argv, PRESETS, doc, preset_of=auto_preset)
+    cfg, given = runtime.parse(cls or CSDConfig, argv, presets, doc, preset_of=auto_preset)
     if cfg.smoke:
         cfg = dataclasses.replace(cfg, **{k: v for k, v in SMOKE.items() if k not in given})
     return cfg, given

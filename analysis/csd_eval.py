@@ -246,7 +246,7 @@ def score_checkpoint(cfg: DiagnosticsConfig, given: dict | None = None) -> dict:
 
 
 def main(argv=None) -> dict:
-    cfg, given = parse_config(argv, DiagnosticsConfig, __doc__)
+    cfg, given = parse_config(argv, DiagnosticsConfig, __doc__, presets=None)  # the training presets change no App. B setting
     try:
         return score_checkpoint(cfg, given)
     except lerobot.DatasetError as e:
