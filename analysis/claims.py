@@ -1,4 +1,4 @@
-"""The comparisons results.py prints as claim lines, one per question the write-up (EXPERIMENTS.md) argues.
+"""The comparisons results.py prints as claim lines, one per question the write-up (docs/EXPERIMENTS.md) argues.
 
 Each is (row a, row b, what a - b measures, the column compared, the paper's pair of results.PAPER_LIBERO rows or
 None where the paper makes no such comparison). A row is a file stem under results/sim/ or a tuple of stems pooled
@@ -27,7 +27,7 @@ CLAIMS = (
     ("csd_only_1h", "vanilla_1h", "CSD without LFM, --budget 1h", "Avg", ("csd_only", "vanilla")),
     ("csd_only_3h", "vanilla_3h", "CSD without LFM, --budget 3h", "Avg", ("csd_only", "vanilla")),
     ("xsvla_3h", "csd_only_3h", "LFM with CSD, --budget 3h", "Avg", ("xsvla", "csd_only")),
-    # the spatial suite alone, 100 demonstrations, 6,000 steps, nothing held out (EXPERIMENTS.md)
+    # the spatial suite alone, 100 demonstrations, 6,000 steps, nothing held out (docs/EXPERIMENTS.md)
     ("spatial100_6k_train_layouts", "spatial100_6k_vanilla_train_layouts",
      "CSD without LFM, spatial suite, its training layouts", "Spatial", ("csd_only", "vanilla")),
     ("spatial100_6k", "spatial100_6k_vanilla", "CSD without LFM, spatial suite, new layouts", "Spatial",

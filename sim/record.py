@@ -15,7 +15,7 @@ Imitation Learning"): the simulator executes the operator's action plus temporal
 dataset records the operator's own action at the state it reached, i.e. how it recovers. The paper trains on
 LIBERO's human demonstrations, which carry their own drift and corrections; the scripted operators are exact, so
 without noise a policy never sees a state off their paths. Default 0: no noise. With action chunks it hurt: the
-labels after a frame correct noise not yet drawn at it (EXPERIMENTS.md, "Demonstrations whose grasps land off
+labels after a frame correct noise not yet drawn at it (docs/EXPERIMENTS.md, "Demonstrations whose grasps land off
 centre").
 `--grasp_jitter d` keeps the recording exact but makes the operators' grasps imprecise instead: each episode's
 descents onto an object end an offset drawn uniformly from [-d, d] m along the finger pads' face (expert.py's

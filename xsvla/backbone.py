@@ -43,7 +43,7 @@ TINY_VLM = dict(  # trains on a 2-core CPU; 16 image tokens per 128 px camera (8
                        image_size=128, patch_size=16),
     scale_factor=2, image_token_id=3, tie_word_embeddings=False)
 # Named tiny geometries (`--vlm NAME`; checkpoints carry their own, so loading needs no name). Measured with CSD on
-# the 1,200-episode recording (EXPERIMENTS.md, "More image tokens move CSD further"): 64 tokens beat 16 (54-57 % vs 48 %).
+# the 1,200-episode recording (docs/EXPERIMENTS.md, "More image tokens move CSD further"): 64 tokens beat 16 (54-57 % vs 48 %).
 WIDE_TEXT = {**TINY_VLM["text_config"], "hidden_size": 256, "intermediate_size": 768, "num_attention_heads": 8,
              "num_key_value_heads": 4}
 WIDER_TEXT = {**WIDE_TEXT, "hidden_size": 384, "intermediate_size": 1152, "num_attention_heads": 12}

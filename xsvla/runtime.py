@@ -9,7 +9,7 @@ command line did not give and prints what it changed, so a run says where it dep
 
 torchrun sets WORLD_SIZE, RANK, LOCAL_RANK and LOCAL_WORLD_SIZE; a plain run is rank 0 of 1. On CPU each process
 gets cores / local processes - its loader workers threads (at least 1): oversubscribed cores stall every parallel
-op (lfm.py measured a tiny training step 17x slower with two threads per core).
+op (a tiny training step runs many times slower with two threads per core; docs/MEASUREMENTS.md).
 """
 import argparse
 import contextlib
