@@ -12,7 +12,6 @@ object.
 Run: python -m analysis.bench --preset tiny      python -m analysis.bench --preset paper --repeats 3
      python -m analysis.bench --preset tiny --csd tiny64w
 """
-import argparse
 import json
 import os
 import platform
@@ -21,7 +20,7 @@ import resource
 import statistics
 import time
 from contextlib import nullcontext
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
