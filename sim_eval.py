@@ -38,6 +38,9 @@ Protocol (choices where the paper is silent, with their source):
   pinched / lifted), whether it let go of a pinched object before lifting it ("let_go"), the lowest eef height
   over it and the eef's offset from its center at the first pinch ("pinch_cm"); per suite the counts and the
   medians. LIBERO records null.
+- --layouts libero|random (tabletop; sim/tabletop.py's docstring): the layout protocol, "libero" by default. The
+  results JSON records it ("layouts") beside the checkpoint's demonstrations' protocol ("train_layouts", from
+  lfm.py's train config), and a "layouts_note" (also printed) when the two differ.
 - --demo_layouts DATASET (tabletop only): episode e of a task replays the layout of that task's e-th recorded
   demonstration in DATASET (its first episodes, inside lfm.py's training split) instead of init state e: does the
   policy solve the layouts it was trained on? (init_state is then -1 in the records.)
@@ -111,7 +114,6 @@ class EvalConfig:
     json: str = ""  # results path (default runs/sim_eval/<suite>_<policy>.json)
     layouts: str = "libero"  # tabletop layout protocol: libero (one scene per task, perturbed) | random (LIBERO: its own)
     demo_layouts: str = ""  # LeRobot dataset folder: replay its recorded layouts per task (training-layout check)
-    fault_episode: str = ""  # test hook "suite/task/episode[:nan]": make that episode's simulator fail at step 3
     quiet: bool = False  # no progress bar
 
     def __post_init__(self):
@@ -256,25 +258,6 @@ def build_policy(cfg: EvalConfig):
 
 
 # ----------------------------------------------------------------------------- episodes
-class FaultyEnv:
-    """Test hook (--fault_episode): raises inside step 3, or returns a NaN state there (':nan')."""
-
-    def __init__(self, env, kind: str):
-        self.env, self.kind, self.n = env, kind, 0
-
-    def __getattr__(self, name):
-        return getattr(self.env, name)
-
-    def step(self, action):
-        self.n += 1
-        out = self.env.step(action)
-        if self.n == 3 and self.kind == "nan":
-            out[0]["state"] = np.full_like(out[0]["state"], np.nan)
-        elif self.n == 3:
-            raise RuntimeError("injected simulator fault (--fault_episode)")
-        return out
-
-
 def demo_seeds(path: str, episodes_per_task: int, layouts: str) -> dict:
     """{(suite, task_id): [layout seed of each of its first episodes_per_task recordings]} from a tabletop dataset."""
     try:
@@ -369,9 +352,6 @@ def run_job(job: dict) -> dict:
     t0 = time.perf_counter()
     try:
         env = _get_env(s, t)
-        fault = cfg.fault_episode.split(":")
-        if fault[0] == f"{s}/{t}/{e}":
-            env = FaultyEnv(env, fault[1] if len(fault) > 1 else "error")
         if "layout_seed" in job:  # --demo_layouts: the recorded demonstration's layout
             obs, _ = env.reset(seed=job["layout_seed"])
         else:

@@ -185,14 +185,36 @@ def test_model_wrapper_batch_queue_and_clipping(tiny_ckpt, monkeypatch):
     assert -1 < g_cont < 0 and g_bin == -1.0  # a half-open command: executed as is, or as "open"
 
 
-def test_simulator_fault_is_recorded_and_the_rest_complete(tmp_path):
+def inject_fault(monkeypatch, kind):
+    """The simulator of the episode on init state 1 fails at its third step: raises, or returns a NaN state."""
+    reset, step = tabletop.TabletopEnv.reset, tabletop.TabletopEnv.step
+
+    def faulty_reset(self, seed=None, options=None):
+        self.faulty = (options or {}).get("init_state") == 1
+        return reset(self, seed, options)
+
+    def faulty_step(self, action):
+        out = step(self, action)
+        if self.faulty and self.steps == 3:
+            if kind == "nan":
+                out[0]["state"] = np.full_like(out[0]["state"], np.nan)
+            else:
+                raise RuntimeError("injected simulator fault")
+        return out
+    monkeypatch.setattr(tabletop.TabletopEnv, "reset", faulty_reset)
+    monkeypatch.setattr(tabletop.TabletopEnv, "step", faulty_step)
+
+
+def test_simulator_fault_is_recorded_and_the_rest_complete(tmp_path, monkeypatch):
     flags = ["--policy", "random", "--suite", "tabletop_spatial", "--tasks", "4", "--episodes_per_task", "3",
              "--max_steps", "15"]
     clean = episodes(run(tmp_path, *flags, name="clean.json"))
-    for kind, reason in (("", "sim_error"), (":nan", "nonfinite_state")):
-        eps = episodes(run(tmp_path, *flags, "--fault_episode", f"tabletop_spatial/4/1{kind}", name="f.json"))
-        assert eps[1]["reason"] == reason and not eps[1]["success"] and eps[1]["steps"] == (2 if not kind else 3)
-        assert ("injected" in eps[1]["error"]) if not kind else ("non-finite" in eps[1]["error"])
+    for kind, reason in (("error", "sim_error"), ("nan", "nonfinite_state")):
+        with monkeypatch.context() as m:
+            inject_fault(m, kind)
+            eps = episodes(run(tmp_path, *flags, name="f.json"))
+        assert eps[1]["reason"] == reason and not eps[1]["success"] and eps[1]["steps"] == (2 if kind == "error" else 3)
+        assert ("injected" in eps[1]["error"]) if kind == "error" else ("non-finite" in eps[1]["error"])
         assert [eps[0], eps[2]] == [clean[0], clean[2]]  # the others run on, on a rebuilt env, unchanged
 
     def broken_reset(self, seed=None, options=None):
