@@ -32,6 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from analysis.csd_report import baseline_label, run_md
+from sim import record
 from xsvla import lerobot, runtime
 from xsvla.teacher import quantize
 from csd import (LABELS, CSDConfig, load_student, manifest_row, natural_manifest, parse_config, parse_label, predict,
@@ -197,7 +198,8 @@ def score_checkpoint(cfg: DiagnosticsConfig, given: dict | None = None) -> dict:
     base = cfg.compare or cfg.vlm
     models = {"model": load_student(str(ckpt), 0, cfg.seed), "untrained": load_student(base, cfg.image_size, cfg.seed, tiny_corpus(ds))}
     res = {"checkpoint": str(ckpt), "untrained_model": base, "compare": bool(cfg.compare), "dataset": str(ds.root),
-           "teacher": cfg.teacher, "eval_prompt": cfg.eval_prompt, "manifests": {}}
+           "layouts": record.recorded_layouts(ds.info), "teacher": cfg.teacher, "eval_prompt": cfg.eval_prompt,
+           "manifests": {}}
     suite, task_index = {e["episode_index"]: e.get("suite") for e in ds.episodes}, ds.column("task_index")
     switch = {}  # two-step episodes of the manifests: where the target moves to the second object (embedded data:
     if lerobot.TARGET_CENTER_KEY in ds.features:  # the simulator's target of every frame; a teacher skips some)

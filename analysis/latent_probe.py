@@ -329,7 +329,7 @@ def main(argv: list[str] | None = None) -> dict:
     res = results(probes, enc, y, train_mask, names, ev, cfg, tc) | {
         "n_episodes_train": len(tr_idx), "n_episodes_test": len(te_idx),
         "command": " ".join(["python", "-m", "analysis.latent_probe", *argv]), "split": split, "dataset": str(ds.root),
-        "episodes_train": ep_ids(tr_idx), "episodes_test": ep_ids(te_idx), "png": str(out / "latent.png")}
+        "layouts": record.recorded_layouts(ds.info), "episodes_train": ep_ids(tr_idx), "episodes_test": ep_ids(te_idx), "png": str(out / "latent.png")}
     write_results(res, out)  # 6.
     print(summary(res))
     return res

@@ -63,7 +63,7 @@ from xsvla import runtime
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
 VARIANTS = {  # file stem -> row label: the anchors on both layout protocols, then the paper's ablation order (Table 2)
     "expert_libero": "scripted expert (anchor)", "random_libero": "random policy (anchor)",
-    "expert": "scripted expert (anchor), random layouts", "random": "random policy (anchor), random layouts",
+    "expert": "scripted expert (anchor)", "random": "random policy (anchor)",
     "vanilla": "vanilla: no CSD, w/o LFM", "lfm_only": "LFM only", "image_only": "image-only pretraining + LFM",
     "csd_only": "CSD w/o LFM", "xsvla": "XS-VLA: CSD + LFM"}
 COLUMNS = ("Spatial", "Object", "Goal", "Long")
@@ -483,7 +483,8 @@ def success_png(runs: list[Run], path: Path):
             d.text((x, bottom + 6), f"{100 * v:.0f}", fill="black", font=font, anchor="mt")
     for row, r in enumerate(ran):
         color = FIG_COLORS["anchor" if r.stem.split("_")[0] in ("expert", "random") else "paper" if r.stem in VARIANTS else "other"]
-        d.text((8, figure_xy(row, 0, 0)[1]), r.label[:40], fill="black", font=font, anchor="lm")
+        label = f"{r.label} ({r.d['layouts']})" if r.d else r.label  # the anchors run on both protocols
+        d.text((8, figure_xy(row, 0, 0)[1]), label[:48], fill="black", font=font, anchor="lm")
         for col, name in enumerate((*COLUMNS, "Avg")):
             p, lo, hi = rates(r.d)[name]
             (x_lo, y), (x_hi, _), (x, _) = (figure_xy(row, col, v) for v in (lo, hi, p))

@@ -58,20 +58,20 @@ def row(md: str, label: str) -> list[str]:
 @pytest.fixture
 def tree(tmp_path):
     write(tmp_path / "results/sim/csd_only.json", sim_json(ALL, TRAIN))
-    write(tmp_path / "results/sim/expert.json", sim_json({s: 10 for s in ALL}))
+    write(tmp_path / "results/sim/expert_libero.json", sim_json({s: 10 for s in ALL}))
     write(tmp_path / "results/sim/reduced_csd3000_lfm1000.json", sim_json({"tabletop_spatial": 1}, TRAIN))
     return tmp_path
 
 
 def test_ablation_table_numbers_and_not_run_rows(tree):
     md = results.main(["--results", str(tree / "results"), "--readme", ""])
-    assert row(md, "CSD w/o LFM")[1:8] == ["30 [11, 60]", "100 [72, 100]", "0 [0, 28]", "50 [24, 76]",
+    assert row(md, "CSD w/o LFM")[1:9] == ["libero", "30 [11, 60]", "100 [72, 100]", "0 [0, 28]", "50 [24, 76]",
                                            "45 [31, 60]", "104.5", "40"]  # Avg: mean 45 %, Wilson on 18/40 pooled
-    assert row(md, "scripted expert (anchor)")[5] == "100 [91, 100]"
+    assert row(md, "scripted expert (anchor)")[6] == "100 [91, 100]"
     for label in ("random policy (anchor)", "vanilla: no CSD, w/o LFM", "LFM only", "XS-VLA: CSD + LFM"):
-        assert row(md, label)[1] == "not run"
+        assert row(md, label)[2] == "not run"
     extra = row(md, "reduced_csd3000_lfm1000")  # an unknown stem comes after the known rows, one suite only
-    assert extra[1:6] == ["10 [2, 40]", "not run", "not run", "not run", "not run"]
+    assert extra[1:7] == ["libero", "10 [2, 40]", "not run", "not run", "not run", "not run"]
     assert md.index("| reduced_csd3000_lfm1000 |") > md.index("| XS-VLA: CSD + LFM |")
     budget = row(md.split("How each row was produced")[1], "CSD w/o LFM")
     assert "1500 steps of 3000 (cut short)" in budget[3] and "no latent" in budget[3] and "batch 32" in budget[3]
@@ -229,7 +229,7 @@ def test_readme_block_replaced_rest_unchanged(tree, capsys):
     md = results.main(["--results", str(tree / "results"), "--readme", str(readme)])
     text = readme.read_text()
     assert text.startswith(head + results.BEGIN + "\n") and text.endswith(results.END + tail)
-    assert "old numbers" not in text and "| CSD w/o LFM | 30 [11, 60] |" in text
+    assert "old numbers" not in text and "| CSD w/o LFM | libero | 30 [11, 60] |" in text
     assert "| reduced_csd3000_lfm1000 |" in md and "| reduced_csd3000_lfm1000 |" not in text  # one suite only
     assert "1 more run: [results/RESULTS.md](results/RESULTS.md)" in text  # the README holds the paper's rows only
     assert "(results/success.png)" in text and "(success.png)" in md  # links relative to each file
@@ -245,7 +245,7 @@ def test_figure_one_row_per_four_suite_run(tree):
     results.main(["--results", str(tree / "results"), "--readme", ""])
     img = Image.open(tree / "results/success.png").convert("RGB")
     rows = [r for r in results.load_sim(tree / "results/sim") if r.d and results.four_suites(r)]
-    assert [r.stem for r in rows] == ["expert", "csd_only"]  # the one-suite run has no row
+    assert [r.stem for r in rows] == ["expert_libero", "csd_only"]  # the one-suite run has no row
     assert img.size == (results.FIG_W, results.FIG_TOP + 2 * results.FIG_ROW_H + 40)
     px = lambda row, col, v: img.getpixel(tuple(round(c) for c in results.figure_xy(row, col, v)))
     assert px(0, 0, 1.0) == results.FIG_COLORS["anchor"]  # the expert: 100 % on Spatial
