@@ -483,8 +483,8 @@ def success_png(runs: list[Run], path: Path):
             d.text((x, bottom + 6), f"{100 * v:.0f}", fill="black", font=font, anchor="mt")
     for row, r in enumerate(ran):
         color = FIG_COLORS["anchor" if r.stem.split("_")[0] in ("expert", "random") else "paper" if r.stem in VARIANTS else "other"]
-        label = f"{r.label} ({r.d['layouts']})" if r.d else r.label  # the anchors run on both protocols
-        d.text((8, figure_xy(row, 0, 0)[1]), label[:48], fill="black", font=font, anchor="lm")
+        tag = f" ({r.d['layouts']})" if r.d else ""  # the protocol: the anchors ran on both
+        d.text((8, figure_xy(row, 0, 0)[1]), r.label[:40 - len(tag)] + tag, fill="black", font=font, anchor="lm")
         for col, name in enumerate((*COLUMNS, "Avg")):
             p, lo, hi = rates(r.d)[name]
             (x_lo, y), (x_hi, _), (x, _) = (figure_xy(row, col, v) for v in (lo, hi, p))
