@@ -350,13 +350,15 @@ def set_trainable(vlm, freeze_vision: bool) -> tuple[int, int]:
     return count_params(vlm)
 
 
-def save_checkpoint(vlm, processor, out: Path, cfg: CSDConfig, step: int, optimizer=None, log_path=None):
+def save_checkpoint(vlm, processor, out: Path, cfg: CSDConfig, step: int, optimizer=None, log_path=None,
+                    command: str = ""):
     """csd.ckpt/, atomically (runtime.atomic_dir): save_pretrained of the VLM and the processor (Hugging Face layout),
     csd_config.json, metrics.jsonl and training_state.pt (optimizer + step, for --resume)."""
     with runtime.atomic_dir(out) as tmp:
         vlm.save_pretrained(tmp)
         processor.save_pretrained(tmp)
-        (tmp / "csd_config.json").write_text(json.dumps({**dataclasses.asdict(cfg), "step": step}, indent=2))
+        (tmp / "csd_config.json").write_text(json.dumps({**dataclasses.asdict(cfg), "step": step, "command": command},
+                                                         indent=2))
         if optimizer is not None:
             torch.save({"step": step, "optimizer": optimizer.state_dict()}, tmp / "training_state.pt")
         if log_path is not None and Path(log_path).exists():
@@ -534,7 +536,7 @@ def log_step(log_path: Path, step: int, loss, gnorm, lr: float, t0: float, c0: f
     return rec
 
 
-def train(cfg: CSDConfig) -> Path:
+def train(cfg: CSDConfig, command: str = "") -> Path:
     rank, world, device = runtime.init_distributed(cfg.device)
     if cfg.dataset == record.DEFAULT_DATASET and rank == 0:
         record.ensure_embedded_dataset(cfg.dataset)
@@ -584,10 +586,10 @@ def train(cfg: CSDConfig) -> Path:
                                    train_acc=f"{100 * point['train_micro']:.0f}%")
                     bar.set_postfix(postfix)
                 if rank == 0 and (done % cfg.save_every == 0 or done == stop):
-                    save_checkpoint(vlm, processor, out, cfg, done, opt, log_path)
+                    save_checkpoint(vlm, processor, out, cfg, done, opt, log_path, command)
         except KeyboardInterrupt:  # Ctrl-C / SIGTERM: keep every finished step, then stop
             if rank == 0 and done > start:
-                save_checkpoint(vlm, processor, out, cfg, done, opt, log_path)
+                save_checkpoint(vlm, processor, out, cfg, done, opt, log_path, command)
             raise SystemExit(f"csd: interrupted after step {done}; saved to {out} (continue with --resume)")
     if world > 1:
         torch.distributed.barrier()
@@ -599,7 +601,7 @@ def train(cfg: CSDConfig) -> Path:
 def main(argv=None):
     cfg, _ = parse_config(argv)
     try:
-        return train(cfg)
+        return train(cfg, runtime.command_line("csd.py", argv))
     except lerobot.DatasetError as e:  # one line naming the file and the feature, not a traceback
         raise SystemExit(f"csd.py: {e}") from None
 

@@ -75,13 +75,15 @@ PAPER_STEPS, PAPER_KL_WARMUP = 160_000, 10_000  # App. A.2
 PRESETS = {  # training defaults per model preset; a flag overrides any of them
     # tiny: sized for <= 45 min on a 2-core CPU (README: measured samples/s); kl_weight from the z = 0 diagnostic
     "tiny": dict(steps=3000, batch_size=32, lr=3e-4, min_lr=3e-5, warmup_steps=100, weight_decay=1e-2,
-                 kl_weight=3e-3, kl_warmup_steps=None, eval_every=250, eval_batches=4, save_every=250, num_workers=1),
+                 kl_weight=3e-3, kl_warmup_steps=None, eval_every=250, eval_batches=4, save_every=250, num_workers=0),
     "paper": dict(steps=PAPER_STEPS, batch_size=32, lr=1e-4, min_lr=2.5e-6, warmup_steps=1000, weight_decay=1e-10,
                   kl_weight=3e-3, kl_warmup_steps=PAPER_KL_WARMUP, eval_every=5000, eval_batches=8, save_every=10_000,
                   num_workers=4),
 }
-# Named CPU budgets for the tiny preset: at most 1 h / 3 h on a 2-core CPU at 1.5 steps/s (batch 32, one thread and
-# one loader worker; docs/MEASUREMENTS.md). `default` is the preset's own.
+# tiny decodes in the training process and gives every core to torch: with one loader worker beside one thread the
+# step ran at 44 samples/s, with two threads and none at 80 (docs/MEASUREMENTS.md).
+# Named CPU budgets for the tiny preset: at most 1 h / 3 h on a 2-core CPU at 1.5 steps/s (batch 32;
+# docs/MEASUREMENTS.md). `default` is the preset's own.
 BUDGETS = {"default": {}, "1h": dict(steps=5000), "3h": dict(steps=16000)}
 SMOKE = dict(steps=4, batch_size=2, warmup_steps=2, eval_every=2, eval_batches=1, save_every=2, num_workers=0)
 
@@ -318,8 +320,9 @@ class NonFiniteLoss(Exception):
 class Trainer:
     """One visible training loop; rank 0 logs and writes, every rank trains its shard."""
 
-    def __init__(self, cfg, policy, optimizer, train_ds, eval_set, device, rank, world, start, bf16):
+    def __init__(self, cfg, policy, optimizer, train_ds, eval_set, device, rank, world, start, bf16, commands=None):
         self.cfg, self.policy, self.opt, self.train_ds = cfg, policy, optimizer, train_ds
+        self.commands = commands or {}  # this run's command line and the stage-1 run's (--init), saved with each step
         self.eval_set, self.device, self.rank, self.world, self.step = eval_set, device, rank, world, start
         self.bf16 = bf16
         self.net = policy
@@ -382,7 +385,8 @@ class Trainer:
 
     def save(self):
         if self.rank == 0:
-            run = {"world_size": self.world, "data_layouts": record.recorded_layouts(self.train_ds.ds.info)}
+            run = {"world_size": self.world, "data_layouts": record.recorded_layouts(self.train_ds.ds.info),
+                   **self.commands}
             save_checkpoint(self.out, self.policy, self.opt, self.step, dataclasses.asdict(self.cfg) | run,
                             self.metrics_path)
         self.last_saved = self.step
@@ -467,7 +471,7 @@ def eval_batches_for(held_ds, n_batches: int, batch_size: int) -> list[list[int]
     return [idx[i:i + batch_size] for i in range(0, n, batch_size)]
 
 
-def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device) -> Trainer:
+def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, command: str = "") -> Trainer:
     """Data, policy (fresh, --init, or --resume), optimiser: everything checked before the first step."""
     say = print if rank == 0 else (lambda *a, **k: None)
     image_keys = [k.strip() for k in cfg.image_keys.split(",") if k.strip()]
@@ -505,7 +509,10 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device) -> T
         f"{cfg.kl_warmup_steps} steps" + (f" (paper: {PAPER_KL_WARMUP} of {PAPER_STEPS}; {cfg.preset} keeps that ratio)"
                                           if PRESETS[cfg.preset]["kl_warmup_steps"] is None and not cfg.smoke else ""))
     eval_set = (held_ds, eval_batches_for(held_ds, cfg.eval_batches, cfg.batch_size))
-    return Trainer(cfg, policy, optimizer, train_ds, eval_set, device, rank, world, start, bf16)
+    init_cfg = Path(cfg.init) / "csd_config.json"
+    commands = {"command": command, "init_command": json.loads(init_cfg.read_text()).get("command", "")
+                if cfg.init.lower() != "none" and init_cfg.is_file() else ""}
+    return Trainer(cfg, policy, optimizer, train_ds, eval_set, device, rank, world, start, bf16, commands)
 
 
 def diagnose(cfg: TrainConfig, overrides: dict) -> dict:
@@ -535,7 +542,7 @@ def main(argv=None):
     rank, world, device = runtime.init_distributed(cfg.device, cfg.threads, cfg.num_workers)
     try:
         with runtime.sigterm_as_interrupt():
-            trainer = setup(cfg, overrides, rank, world, device)
+            trainer = setup(cfg, overrides, rank, world, device, runtime.command_line("lfm.py", argv))
             stop = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
             if trainer.step >= stop:
                 print(f"{cfg.out} is already at step {trainer.step} (>= {stop}); nothing to do")

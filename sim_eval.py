@@ -100,7 +100,7 @@ class EvalConfig:
     episodes_per_task: int = 10  # paper: 10 per task
     tasks: str = ""  # comma-separated task ids to run (default: every task of the suite)
     seed: int = 0  # episode e uses init state (seed + e) % 50 and a noise seed derived from it
-    workers: int = 1  # local worker processes (each builds its own simulators and policy)
+    workers: int = 0  # local worker processes, each with its own simulators and policy (0: one per core on CPU, 1 on GPU)
     threads: int = 0  # torch threads per process (0: 1 when workers > 1 or under torchrun, else torch's default)
     n_action_steps: int = 0  # actions executed per predicted chunk (0: the checkpoint's)
     num_steps: int = 0  # Euler steps per chunk (0: the checkpoint's)
@@ -122,6 +122,10 @@ class EvalConfig:
         expand_suites(self.suite)  # validates
         if self.policy == "expert" and self.suite.startswith("libero"):
             raise SystemExit("--policy expert: the scripted expert exists for tabletop_* suites only")
+        if self.workers == 0:  # each worker runs one torch thread, so one per core keeps every core busy
+            gpu = self.device != "cpu" and torch.cuda.is_available()
+            local = int(os.environ.get("LOCAL_WORLD_SIZE", os.environ.get("WORLD_SIZE", "1")))
+            self.workers = 1 if gpu else max(1, (os.cpu_count() or 1) // local)
         for name in ("episodes_per_task", "workers"):
             if getattr(self, name) < 1:
                 raise SystemExit(f"--{name} must be >= 1, got {getattr(self, name)}")
@@ -514,7 +518,7 @@ def run_config(cfg: EvalConfig, argv: list[str]) -> dict:
         raw = json.loads((Path(cfg.ckpt) / "config.json").read_text())
         ckpt = {"path": str(Path(cfg.ckpt).resolve()), "model_config": raw.get("xsvla"),
                 "train_config": raw.get("train_config") or None}
-    return {"command": " ".join(["sim_eval.py", *argv]), "eval": dataclasses.asdict(cfg),
+    return {"command": runtime.command_line("sim_eval.py", argv), "eval": dataclasses.asdict(cfg),
             "world_size": int(os.environ.get("WORLD_SIZE", "1")), "versions": versions, "checkpoint": ckpt}
 
 

@@ -307,7 +307,8 @@ def test_two_steps_then_resume_matches_four_straight(tiny_ds, trained, tmp_path)
     np.testing.assert_allclose(a, b, rtol=1e-4)
     ckpt = trained
     assert (ckpt / "config.json").exists() and (ckpt / "model.safetensors").exists()
-    assert json.loads((ckpt / "csd_config.json").read_text())["step"] == 4
+    saved = json.loads((ckpt / "csd_config.json").read_text())
+    assert saved["step"] == 4 and saved["command"].startswith("python csd.py ")  # lfm.py copies it into its own
     vlm, proc = backbone.load_vlm(str(ckpt))  # Hugging Face layout: loads back with from_pretrained
     assert proc.tokenizer("center")["input_ids"]
     with pytest.raises(SystemExit):

@@ -220,9 +220,13 @@ def test_init_from_csd_checkpoint_prints_the_transfer_report(dataset, tmp_path, 
     vlm, processor = backbone.load_vlm("tiny")
     vlm.save_pretrained(csd)
     processor.save_pretrained(csd)
+    (csd / "csd_config.json").write_text(json.dumps({"command": "python csd.py --steps 7"}))
     run(dataset, tmp_path / "b.ckpt", "--init", str(csd), "--steps", "1")
     text = capsys.readouterr().out
     assert "transfer report" in text and "copied" in text and "skipped" in text
+    saved = json.loads((tmp_path / "b.ckpt" / "config.json").read_text())["train_config"]  # both stages' commands
+    assert saved["init_command"] == "python csd.py --steps 7"
+    assert saved["command"].startswith("python lfm.py --smoke") and f"--init {csd}" in saved["command"]
     with pytest.raises(SystemExit) as e:
         run(dataset, tmp_path / "c.ckpt", "--init", str(tmp_path / "nowhere"))
     assert "--init" in str(e.value)

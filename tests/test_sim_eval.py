@@ -20,7 +20,8 @@ libero = pytest.mark.skipif(not HAVE_LIBERO, reason="LIBERO not installed (pip i
 
 
 def run(tmp_path, *flags, name="r.json"):
-    out = sim_eval.main([*flags, "--json", str(tmp_path / name), "--quiet"])
+    workers = [] if "--workers" in flags else ["--workers", "1"]  # in this process unless a test asks for a pool
+    out = sim_eval.main([*flags, *workers, "--json", str(tmp_path / name), "--quiet"])
     assert json.loads((tmp_path / name).read_text()) == json.loads(json.dumps(out))  # what was written
     return out
 

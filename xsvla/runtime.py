@@ -18,6 +18,7 @@ import inspect
 import math
 import os
 import re
+import shlex
 import shutil
 import signal
 import sys
@@ -156,6 +157,11 @@ def init_distributed(device_name: str, threads: int = 0, loader_workers: int = 0
 
 def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt
+
+
+def command_line(script: str, argv: list[str] | None) -> str:
+    """The command that started this run, as a user would type it (saved in checkpoints and results)."""
+    return " ".join(["python", script, *map(shlex.quote, sys.argv[1:] if argv is None else argv)])
 
 
 @contextlib.contextmanager
