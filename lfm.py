@@ -23,8 +23,8 @@ and no prior gap, and may still show a z = 0 gap (z = 0 is not a norm its decode
 
 Choices where the paper is silent (named, with their source):
 - optimiser AdamW, betas (0.9, 0.95), eps 1e-8, grad-norm clip 10, linear warmup then cosine
-  decay to min_lr at the last step (SmolVLA's recipe; paper preset lr 1e-4 -> 2.5e-6, 1,000
-  warmup steps, weight decay 1e-10, batch 32 per process). lambda_FM = 1 (only the ratio
+  decay to min_lr at the last step (SmolVLA's recipe, TrainConfig's defaults: lr 1e-4 -> 2.5e-6,
+  1,000 warmup steps, weight decay 1e-10, batch 32 per process; the tiny preset prints what it changes). lambda_FM = 1 (only the ratio
   to lambda_KL matters; model flag --lambda_fm). The final lambda_KL = 3e-3 is this repo's
   choice from the z = 0 diagnostic (the paper gives only the warmup length): the smallest weight
   of a sweep whose held-out z = 0 gap stayed under 1 % (docs/EXPERIMENTS.md has the sweep).
@@ -72,16 +72,20 @@ from xsvla import augment, lerobot, runtime
 # ----------------------------------------------------------------------------- config
 PAPER_STEPS, PAPER_KL_WARMUP = 160_000, 10_000  # App. A.2
 
-PRESETS = {  # training defaults per model preset; a flag overrides any of them
-    # tiny: sized for <= 45 min on a 2-core CPU (README: measured samples/s); kl_weight from the z = 0 diagnostic
-    "tiny": dict(steps=3000, batch_size=32, lr=3e-4, min_lr=3e-5, warmup_steps=100, weight_decay=1e-2,
-                 kl_weight=3e-3, kl_warmup_steps=None, eval_every=250, eval_batches=4, save_every=250, num_workers=0),
-    "paper": dict(steps=PAPER_STEPS, batch_size=32, lr=1e-4, min_lr=2.5e-6, warmup_steps=1000, weight_decay=1e-10,
-                  kl_weight=3e-3, kl_warmup_steps=PAPER_KL_WARMUP, eval_every=5000, eval_batches=8, save_every=10_000,
-                  num_workers=4),
+def _kl_warmup_ratio(cfg) -> int:
+    """The paper's KL warmup / training length, 10k / 160k, kept at any length (the tiny preset's rule)."""
+    return max(1, round(cfg.steps * PAPER_KL_WARMUP / PAPER_STEPS))
+
+
+# Each preset lists only what it changes from TrainConfig's defaults (the paper's, App. A.2 / SmolVLA); a value may be
+# a function of the config resolved so far. tiny is sized for <= 45 min on a 2-core CPU (docs/MEASUREMENTS.md); its
+# kl_weight is the paper preset's. It decodes in the training process and gives every core to torch: with one loader
+# worker beside one thread the step ran at 44 samples/s, with two threads and none at 80 (docs/MEASUREMENTS.md).
+PRESETS = {
+    "paper": {},
+    "tiny": dict(steps=3000, lr=3e-4, min_lr=3e-5, warmup_steps=100, weight_decay=1e-2, kl_warmup_steps=_kl_warmup_ratio,
+                 eval_every=250, eval_batches=4, save_every=250, num_workers=0),
 }
-# tiny decodes in the training process and gives every core to torch: with one loader worker beside one thread the
-# step ran at 44 samples/s, with two threads and none at 80 (docs/MEASUREMENTS.md).
 # Named CPU budgets for the tiny preset: at most 1 h / 3 h on a 2-core CPU at 1.5 steps/s (batch 32;
 # docs/MEASUREMENTS.md). `default` is the preset's own.
 BUDGETS = {"default": {}, "1h": dict(steps=5000), "3h": dict(steps=16000)}
@@ -90,7 +94,7 @@ SMOKE = dict(steps=4, batch_size=2, warmup_steps=2, eval_every=2, eval_batches=1
 
 @dataclass
 class TrainConfig:
-    preset: str = "tiny"  # model and training preset: tiny | paper
+    preset: str = "tiny"  # model and training preset: tiny (the embedded default; it prints what it changes) | paper
     init: str = "none"  # stage-1 checkpoint folder (csd.ckpt/) whose backbone initialises the VLM, or "none"
     no_latent: bool = False  # "w/o LFM": no CVAE, no z token (standard SmolVLA flow matching)
     dataset: str = record.DEFAULT_DATASET  # LeRobot dataset folder or hub id; the embedded one is recorded if missing
@@ -101,22 +105,22 @@ class TrainConfig:
     out: str = "lfm.ckpt"  # checkpoint folder (written atomically)
     metrics: str = ""  # metrics.jsonl path; "" = <out>.metrics.jsonl beside out (as csd.py), copied into each checkpoint
     budget: str = "default"  # named budget for the tiny preset on the 2-core CPU: default (3,000 steps) | 1h | 3h
-    steps: int | None = None  # optimiser steps in total; None = the budget's, else the preset's (paper 160,000, App. A.2)
+    steps: int = PAPER_STEPS  # optimiser steps in total (App. A.2: 160,000)
     stop_after: int = 0  # stop (and save) once this step is reached, as if interrupted; 0 = run to `steps`
-    batch_size: int | None = None  # per process; None = preset (32 [silent; SmolVLA])
-    lr: float | None = None  # peak learning rate; None = preset (paper 1e-4 [silent; SmolVLA]; tiny 3e-4)
-    min_lr: float | None = None  # lr at the last step (cosine floor); None = preset (paper 2.5e-6 [SmolVLA]; tiny 3e-5)
-    warmup_steps: int | None = None  # linear lr warmup; None = preset (paper 1,000 [SmolVLA]; tiny 100)
-    weight_decay: float | None = None  # AdamW weight decay; None = preset (paper 1e-10 [SmolVLA]; tiny 1e-2)
-    grad_clip: float = 10.0  # max global grad norm (SmolVLA)
+    batch_size: int = 32  # per process [silent; SmolVLA 32]
+    lr: float = 1e-4  # peak learning rate [silent; SmolVLA 1e-4]
+    min_lr: float = 2.5e-6  # lr at the last step, the cosine floor [silent; SmolVLA 2.5e-6]
+    warmup_steps: int = 1000  # linear lr warmup [silent; SmolVLA 1,000]
+    weight_decay: float = 1e-10  # AdamW weight decay [silent; SmolVLA 1e-10]
+    grad_clip: float = 10.0  # max global grad norm [silent; SmolVLA 10]
     flow_samples: int = 1  # (tau, eps) draws per encoded prefix, loss their mean (XSVLA.forward) [silent; SmolVLA 1]
     random_shift: int = 0  # stage-2 image augmentation: random shift of up to N px per image (paper silent, SmolVLA 0)
-    kl_weight: float | None = None  # lambda_KL after warmup; None = preset (3e-3 [silent; this repo's choice])
-    kl_warmup_steps: int | None = None  # lambda_KL linear warmup; None = preset (paper 10,000; tiny steps/16)
-    eval_every: int | None = None  # held-out z / z = 0 diagnostic interval; None = preset
-    eval_batches: int | None = None  # held-out batches per diagnostic; None = preset
-    save_every: int | None = None  # checkpoint interval; None = preset
-    num_workers: int | None = None  # DataLoader worker processes decoding images; None = preset
+    kl_weight: float = 3e-3  # lambda_KL after warmup [silent; this repo's choice from the z = 0 diagnostic]
+    kl_warmup_steps: int = PAPER_KL_WARMUP  # lambda_KL linear warmup from 0 (App. A.2: 10,000)
+    eval_every: int = 5000  # held-out z / z = 0 diagnostic interval (steps)
+    eval_batches: int = 8  # held-out batches per diagnostic
+    save_every: int = 10_000  # checkpoint interval (steps)
+    num_workers: int = 4  # DataLoader worker processes decoding images
     threads: int = 0  # torch threads per training process on CPU; 0 = cores / processes - workers, at least 1
     seed: int = 0  # data order and model noise
     device: str = "auto"  # auto (cuda if available) | cpu | cuda
@@ -139,29 +143,54 @@ class TrainConfig:
         if self.flow_samples < 1:
             raise ValueError(f"--flow_samples {self.flow_samples}: expected a positive integer")
 
-    def resolved(self) -> "TrainConfig":
-        """Fill every None: an explicit flag wins, then --smoke's small budget, then the preset."""
+    def layers(self) -> dict:
+        """What fills the fields not given, later layers winning: the preset, the named budget, --smoke."""
         if self.budget not in BUDGETS:
             raise ValueError(f"--budget {self.budget!r}: expected one of {', '.join(BUDGETS)}")
         if self.budget != "default" and self.preset != "tiny":
             raise ValueError(f"--budget {self.budget}: the named budgets are for --preset tiny on the CPU")
-        defaults = {**PRESETS[self.preset], **BUDGETS[self.budget], **(SMOKE if self.smoke else {})}
-        cfg = dataclasses.replace(self, **{k: v for k, v in defaults.items() if getattr(self, k) is None})
-        if cfg.kl_warmup_steps is None:  # tiny: the paper's warmup/length ratio, 10k/160k
-            cfg.kl_warmup_steps = max(1, round(cfg.steps * PAPER_KL_WARMUP / PAPER_STEPS))
+        return {f"preset {self.preset}": PRESETS[self.preset], f"budget {self.budget}": BUDGETS[self.budget],
+                "--smoke": SMOKE if self.smoke else {}}
+
+    def resolved(self, given=None, say=None) -> "TrainConfig":
+        """The layers fill every field the command line did not give (given: the flag names; None = every field
+        that differs from its default, for configs built in code); say(line) reports each layer's changes."""
+        defaults = {f.name: f.default for f in fields(TrainConfig)}
+        given = {k for k, v in dataclasses.asdict(self).items() if v != defaults[k]} if given is None else set(given)
+        cfg, rules = self, []
+        for name, layer in self.layers().items():  # values first; rules (functions) on the final values, after
+            fill = {k: v for k, v in layer.items() if k not in given and not callable(v)}
+            rules += [(name, k, v) for k, v in layer.items() if k not in given and callable(v)]
+            cfg = report(name, cfg, fill, say)
+        for name, k, rule in rules:
+            cfg = report(name, cfg, {k: rule(cfg)}, say)
         for k in ("steps", "batch_size", "eval_every", "eval_batches", "save_every"):
             if getattr(cfg, k) < 1:
                 raise ValueError(f"--{k} {getattr(cfg, k)}: expected a positive integer")
         return cfg
 
 
+def report(layer: str, cfg: TrainConfig, fill: dict, say=None) -> TrainConfig:
+    """cfg with fill applied; say(line) names what changed and which layer changed it."""
+    changed = {k: v for k, v in fill.items() if v != getattr(cfg, k)}
+    if changed and say:
+        say(f"{layer}: " + ", ".join(f"{k} {getattr(cfg, k)} -> {v}" for k, v in changed.items()))
+    return dataclasses.replace(cfg, **fill)
+
+
 MODEL_FLAGS_SKIP = {"use_latent", "state_dim", "action_dim", "num_cameras"}  # set from --no_latent and the dataset
 
 
 def parse_args(argv=None) -> tuple[TrainConfig, dict]:
-    """Flat flags from TrainConfig and from model.XSVLAConfig (model flags default to the preset's values)."""
+    """Flat flags from TrainConfig and from model.XSVLAConfig -> (the resolved TrainConfig, the model flags given).
+    The preset, budget and --smoke fill what the command line did not give, and say what they change; model flags
+    default to the model preset's values."""
     cfg, given = runtime.parse(TrainConfig, argv, doc=__doc__, also=model.XSVLAConfig, also_skip=MODEL_FLAGS_SKIP)
     train = {f.name for f in fields(TrainConfig)}
+    try:
+        cfg = cfg.resolved({k for k in given if k in train}, print if int(os.environ.get("RANK", "0")) == 0 else None)
+    except ValueError as e:
+        raise SystemExit(f"lfm.py: {e}") from None
     return cfg, {k: v for k, v in given.items() if k not in train}
 
 
@@ -507,7 +536,7 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, comm
     say(f"steps {cfg.steps}, batch {cfg.batch_size} x {world} processes = effective batch {cfg.batch_size * world}; "
         f"lr {cfg.lr} (warmup {cfg.warmup_steps}, cosine to {cfg.min_lr}); lambda_KL {cfg.kl_weight} warmed up over "
         f"{cfg.kl_warmup_steps} steps" + (f" (paper: {PAPER_KL_WARMUP} of {PAPER_STEPS}; {cfg.preset} keeps that ratio)"
-                                          if PRESETS[cfg.preset]["kl_warmup_steps"] is None and not cfg.smoke else ""))
+                                          if callable(PRESETS[cfg.preset].get("kl_warmup_steps")) else ""))
     eval_set = (held_ds, eval_batches_for(held_ds, cfg.eval_batches, cfg.batch_size))
     init_cfg = Path(cfg.init) / "csd_config.json"
     commands = {"command": command, "init_command": json.loads(init_cfg.read_text()).get("command", "")
@@ -527,16 +556,7 @@ def diagnose(cfg: TrainConfig, overrides: dict) -> dict:
 
 
 def main(argv=None):
-    given, overrides = parse_args(argv)
-    try:
-        cfg = given.resolved()
-    except ValueError as e:
-        raise SystemExit(f"lfm.py: {e}") from None
-    filled = {k: v for k, v in dataclasses.asdict(cfg).items() if getattr(given, k) is None}
-    if filled and int(os.environ.get("RANK", "0")) == 0:
-        source = "preset " + cfg.preset + (f", budget {cfg.budget}" if cfg.budget != "default" else "") + \
-                 (", --smoke" if cfg.smoke else "")
-        print(f"{source}: " + ", ".join(f"{k} {v}" for k, v in filled.items()))
+    cfg, overrides = parse_args(argv)
     if cfg.diagnose:
         return diagnose(dataclasses.replace(cfg, resume=True), overrides)
     rank, world, device = runtime.init_distributed(cfg.device, cfg.threads, cfg.num_workers)

@@ -67,23 +67,23 @@ from xsvla.backbone import PAPER_VLM, load_processor, load_vlm
 # ----------------------------------------------------------------------------------------------- config
 @dataclass
 class XSVLAConfig:
-    vlm: str = "tiny"                 # "tiny" (backbone.TINY_GEOMETRIES: tiny64...), a hub id, or a folder (csd.ckpt/)
+    vlm: str = PAPER_VLM              # SmolVLM2-256M (Sec. 4); "tiny" (backbone.TINY_GEOMETRIES), a hub id or a folder
     pretrained: bool = True           # False: random weights from the embedded geometry (no download; tests, bench)
-    num_vlm_layers: int = 4           # retained text layers (App. A.1: 16 for the paper's SmolVLM2)
-    chunk_size: int = 16              # k, actions per chunk [silent; SmolVLA 50; tiny 16 from the DESIGN probe]
-    n_action_steps: int = 8           # actions executed per chunk [silent; SmolVLA executes its whole 50]
+    num_vlm_layers: int = 16          # retained text layers: the first 16 of SmolVLM2's 30 (App. A.1 Transfer)
+    chunk_size: int = 50              # k, actions per chunk [silent; SmolVLA 50]
+    n_action_steps: int = 50          # actions executed per chunk [silent; SmolVLA executes its whole chunk]
     state_dim: int = 8                # proprioceptive state (tabletop and LIBERO: 8)
     action_dim: int = 7               # [dx, dy, dz, droll, dpitch, dyaw, gripper]
     num_cameras: int = 2              # agentview + wrist
-    image_size: int = 128             # square camera images fed to the vision tower (paper: 512)
+    image_size: int = 512             # square camera images fed to the vision tower (SmolVLM2's 512)
     max_lang_len: int = 48            # instruction tokens [silent; SmolVLA 48]
     embed_scale: bool = True          # multiply image/language embeddings by sqrt(D) [silent; SmolVLA]
     use_latent: bool = True           # False: no CVAE, no z token ("w/o LFM", vanilla SmolVLA-style policy)
     latent_dim: int = 32              # z [silent; ACT 32]
     cvae_d_model: int = 256           # App. A.2
-    cvae_layers: int = 2              # [silent; ACT 4 (paper preset); tiny 2]
+    cvae_layers: int = 4              # CVAE encoder layers [silent; ACT 4]
     cvae_heads: int = 8               # [silent; ACT 8]
-    cvae_ff: int = 1024               # [silent; ACT 3200 (paper preset); tiny 4 x d_model]
+    cvae_ff: int = 3200               # CVAE feed-forward width [silent; ACT 3200]
     cvae_dropout: float = 0.1         # App. A.2 names dropout; value [ACT 0.1]
     z_dropout: float = 0.0            # [not in the paper] training only: this fraction of samples gets z = 0 instead
                                       # of the posterior sample, so the deployment z = 0 is an input the decoder saw
@@ -118,8 +118,9 @@ class XSVLAConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "XSVLAConfig":
-        presets = {"tiny": {}, "paper": dict(vlm=PAPER_VLM, num_vlm_layers=16, chunk_size=50, n_action_steps=50,
-                                               image_size=512, cvae_layers=4, cvae_ff=3200)}
+        presets = {"paper": {},  # each lists only what it changes from the defaults (the paper's)
+                   "tiny": dict(vlm="tiny", num_vlm_layers=4, chunk_size=16, n_action_steps=8, image_size=128,
+                                cvae_layers=2, cvae_ff=1024)}  # chunk 16 and 8 executed: DESIGN.md's probe
         if name not in presets:
             raise ValueError(f"unknown preset {name!r}; expected one of {sorted(presets)}")
         return cls.from_dict({**presets[name], **overrides})

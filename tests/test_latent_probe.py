@@ -144,7 +144,7 @@ def test_end_to_end_writes_json_and_png(result, dataset):
     assert saved["balanced_accuracy"]["mu"] == pytest.approx(np.mean(per)) == pytest.approx(saved["probe_accuracy"])
     ev = saved["explained_variance"]
     assert len(ev) == 2 and ev[0] >= ev[1] > 0 and sum(ev) <= 1 + 1e-9
-    assert saved["checkpoint"]["steps"] == 4 and saved["checkpoint"]["kl_weight"] == lfm.PRESETS["tiny"]["kl_weight"]
+    assert saved["checkpoint"]["steps"] == 4 and saved["checkpoint"]["kl_weight"] == lfm.TrainConfig.kl_weight
     assert saved["stride"] == 3 and saved["seed"] == 0 and "--stride 3" in saved["command"]
     assert saved["dataset"] == str(lerobot.LeRobotDataset(dataset).root)  # the checkpoint's dataset by default
     with Image.open(out / "latent.png") as im:

@@ -106,7 +106,7 @@ def test_smoke_writes_loadable_checkpoint_and_composes_the_loss(dataset, straigh
     lines = train_lines(out)
     assert [m["step"] for m in lines] == [1, 2, 3, 4]
     # smoke: kl warmup 1 step, so lambda_KL = 0 at step 0, then the preset's weight
-    w = lfm.PRESETS["tiny"]["kl_weight"]
+    w = lfm.TrainConfig.kl_weight
     assert [m["kl_weight"] for m in lines] == [0.0, w, w, w]
     for m in lines:  # L = lambda_FM * L_FM + lambda_KL * L_KL with lambda_FM = 1
         assert math.isclose(m["loss"], m["flow_loss"] + m["kl_weight"] * m["kl"], rel_tol=1e-5, abs_tol=1e-7)
