@@ -267,6 +267,10 @@ def build_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], s
     if init:
         check_init(init)
     try:
+        fill = {k: v for k, v in model.PRESETS[cfg.preset].items() if k not in overrides and not (init and k == "vlm")}
+        if fill:
+            print(f"model preset {cfg.preset}: " + ", ".join(f"{k} {getattr(model.XSVLAConfig, k)} -> {v}"
+                                                            for k, v in fill.items()))
         mcfg = model.XSVLAConfig.preset(cfg.preset, **({"vlm": init} if init else {}), **overrides, **dims)
         check_stats(stats, mcfg, cfg.state_key, cfg.action_key, f"dataset {ds.root}")
         torch.manual_seed(cfg.seed)  # the random parts (tiny VLM, expert, CVAE) start the same for a seed

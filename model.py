@@ -65,6 +65,11 @@ from transformers import SmolVLMConfig, SmolVLMForConditionalGeneration
 from xsvla.backbone import PAPER_VLM, load_processor, load_vlm
 
 # ----------------------------------------------------------------------------------------------- config
+PRESETS = {"paper": {},  # each lists only what it changes from XSVLAConfig's defaults (the paper's)
+           "tiny": dict(vlm="tiny", num_vlm_layers=4, chunk_size=16, n_action_steps=8, image_size=128,
+                        cvae_layers=2, cvae_ff=1024)}  # the embedded default; chunk 16, 8 executed: DESIGN.md's probe
+
+
 @dataclass
 class XSVLAConfig:
     vlm: str = PAPER_VLM              # SmolVLM2-256M (Sec. 4); "tiny" (backbone.TINY_GEOMETRIES), a hub id or a folder
@@ -118,12 +123,9 @@ class XSVLAConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "XSVLAConfig":
-        presets = {"paper": {},  # each lists only what it changes from the defaults (the paper's)
-                   "tiny": dict(vlm="tiny", num_vlm_layers=4, chunk_size=16, n_action_steps=8, image_size=128,
-                                cvae_layers=2, cvae_ff=1024)}  # chunk 16 and 8 executed: DESIGN.md's probe
-        if name not in presets:
-            raise ValueError(f"unknown preset {name!r}; expected one of {sorted(presets)}")
-        return cls.from_dict({**presets[name], **overrides})
+        if name not in PRESETS:
+            raise ValueError(f"unknown preset {name!r}; expected one of {sorted(PRESETS)}")
+        return cls.from_dict({**PRESETS[name], **overrides})
 
     def to_dict(self) -> dict:
         return asdict(self)
