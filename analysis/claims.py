@@ -18,11 +18,19 @@ def all_layouts(stem: str) -> tuple[str, ...]:
 
 
 CLAIMS = (
+    ("xsvla", "vanilla", "the full method against the baseline (CSD and LFM together)", "Avg", ("xsvla", "vanilla")),
     ("csd_only", "vanilla", "CSD without LFM", "Avg", ("csd_only", "vanilla")),
     ("xsvla", "lfm_only", "CSD with LFM", "Avg", ("xsvla", "lfm_only")),
     ("xsvla", "image_only", "spatial labels vs image-only pretraining", "Avg", ("xsvla", "image_only")),
     ("lfm_only", "vanilla", "LFM without CSD", "Avg", ("lfm_only", "vanilla")),
     ("xsvla", "csd_only", "LFM with CSD", "Avg", ("xsvla", "csd_only")),
+    # the same on layouts=random, the suite's first protocol (every object anywhere on the table)
+    ("csd_only_random", "vanilla_random", "CSD without LFM, layouts=random", "Avg", ("csd_only", "vanilla")),
+    ("xsvla_random", "lfm_only_random", "CSD with LFM, layouts=random", "Avg", ("xsvla", "lfm_only")),
+    ("xsvla_random", "image_only_random", "spatial labels vs image-only pretraining, layouts=random", "Avg",
+     ("xsvla", "image_only")),
+    ("lfm_only_random", "vanilla_random", "LFM without CSD, layouts=random", "Avg", ("lfm_only", "vanilla")),
+    ("xsvla_random", "csd_only_random", "LFM with CSD, layouts=random", "Avg", ("xsvla", "csd_only")),
     # the named budgets: --budget 1h (5,000 steps) and 3h (16,000 steps)
     ("csd_only_1h", "vanilla_1h", "CSD without LFM, --budget 1h", "Avg", ("csd_only", "vanilla")),
     ("csd_only_3h", "vanilla_3h", "CSD without LFM, --budget 3h", "Avg", ("csd_only", "vanilla")),

@@ -58,7 +58,7 @@ def row(md: str, label: str) -> list[str]:
 @pytest.fixture
 def tree(tmp_path):
     write(tmp_path / "results/sim/csd_only.json", sim_json(ALL, TRAIN))
-    write(tmp_path / "results/sim/expert_libero.json", sim_json({s: 10 for s in ALL}))
+    write(tmp_path / "results/sim/expert.json", sim_json({s: 10 for s in ALL}))
     write(tmp_path / "results/sim/reduced_csd3000_lfm1000.json", sim_json({"tabletop_spatial": 1}, TRAIN))
     return tmp_path
 
@@ -245,7 +245,7 @@ def test_figure_one_row_per_four_suite_run(tree):
     results.main(["--results", str(tree / "results"), "--readme", ""])
     img = Image.open(tree / "results/success.png").convert("RGB")
     rows = [r for r in results.load_sim(tree / "results/sim") if r.d and results.four_suites(r)]
-    assert [r.stem for r in rows] == ["expert_libero", "csd_only"]  # the one-suite run has no row
+    assert [r.stem for r in rows] == ["expert", "csd_only"]  # the one-suite run has no row
     assert img.size == (results.FIG_W, results.FIG_TOP + 2 * results.FIG_ROW_H + 40)
     px = lambda row, col, v: img.getpixel(tuple(round(c) for c in results.figure_xy(row, col, v)))
     assert px(0, 0, 1.0) == results.FIG_COLORS["anchor"]  # the expert: 100 % on Spatial
