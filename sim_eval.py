@@ -44,7 +44,8 @@ Protocol (choices where the paper is silent, with their source):
 - --demo_layouts DATASET (tabletop only): episode e of a task replays the layout of that task's e-th recorded
   demonstration in DATASET (its first episodes, inside lfm.py's training split) instead of init state e: does the
   policy solve the layouts it was trained on? (init_state is then -1 in the records.)
-- Parallel: --workers W processes (spawn), each with its own simulators and policy and torch.set_num_threads(1);
+- Parallel: --workers W processes (spawn; by default one per CPU core, one on a GPU), each with its own simulators
+  and policy and torch.set_num_threads(1);
   under torchrun the episode list is sharded over ranks (gloo) and gathered with all_gather_object. Every episode
   is a pure function of (suite, task, episode, seed), so results are identical for any W or world size.
   Ctrl-C or SIGTERM stops every worker and writes nothing (one line says how many episodes had finished).
@@ -56,7 +57,7 @@ Videos (--video_dir): sim/video.py.
 
 Run:
     python sim_eval.py --ckpt lfm.ckpt                                   # all four tabletop suites, 10 ep/task
-    python sim_eval.py --policy expert --suite tabletop_all --workers 2  # the scripted-expert anchor
+    python sim_eval.py --policy expert --suite tabletop_all              # the scripted-expert anchor
     python sim_eval.py --ckpt lfm.ckpt --suite libero_spatial --video_dir videos   # real LIBERO (GPU machine)
     torchrun --nproc_per_node 4 sim_eval.py --ckpt lfm.ckpt --suite libero_all
 """
