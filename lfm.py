@@ -42,10 +42,6 @@ Choices where the paper is silent (named, with their source):
   resumed run repeats an uninterrupted one exactly on CPU (same thread count), and the order
   does not depend on the number of DataLoader workers.
 - `--batch_size` is per process; the effective batch is batch_size x world size.
-- `--z_dropout p` (not in the paper; 0 by default): in training, a fraction p of the samples gets z = 0 instead
-  of its posterior sample, as classifier-free guidance drops its condition, so the deployment z = 0 is an input
-  the decoder has seen (the z = 0 gap above) and a latent that carries information need not be all of the answer
-  (a study option; docs/EXPERIMENTS.md has what it did).
 - no image augmentation by default (SmolVLA's; the paper names none for stage 2). `--random_shift N`
   moves each training image by up to N px (augment.random_shift, DrQ's), a study flag.
 """
@@ -181,11 +177,11 @@ def report(layer: str, cfg: TrainConfig, fill: dict, say=None) -> TrainConfig:
 MODEL_FLAGS_SKIP = {"use_latent", "state_dim", "action_dim", "num_cameras"}  # set from --no_latent and the dataset
 
 
-def parse_args(argv=None) -> tuple[TrainConfig, dict]:
-    """Flat flags from TrainConfig and from model.XSVLAConfig -> (the resolved TrainConfig, the model flags given).
-    The preset, budget and --smoke fill what the command line did not give, and say what they change; model flags
-    default to the model preset's values."""
-    cfg, given = runtime.parse(TrainConfig, argv, doc=__doc__, also=model.XSVLAConfig, also_skip=MODEL_FLAGS_SKIP)
+def parse_args(argv=None, model_config=model.XSVLAConfig) -> tuple[TrainConfig, dict]:
+    """Flat flags from TrainConfig and from model_config (model.XSVLAConfig, or a study's subclass) -> (the resolved
+    TrainConfig, the model flags given). The preset, budget and --smoke fill what the command line did not give,
+    and say what they change; model flags default to the model preset's values."""
+    cfg, given = runtime.parse(TrainConfig, argv, doc=__doc__, also=model_config, also_skip=MODEL_FLAGS_SKIP)
     train = {f.name for f in fields(TrainConfig)}
     try:
         cfg = cfg.resolved({k for k in given if k in train}, print if int(os.environ.get("RANK", "0")) == 0 else None)
@@ -258,9 +254,9 @@ def check_init(init: str):
                          f"'smolvlm' (a csd.ckpt/ written by csd.py){hint}")
 
 
-def build_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], stats: dict):
-    """XSVLA for this dataset's dims; --init loads the VLM from the stage-1 checkpoint and reports the transfer
-    (App. A.1: theta_VLM(0) <- theta_CSD; the checkpoint's geometry and tokenizer, so no hub download)."""
+def build_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], stats: dict, policy_cls=model.XSVLA):
+    """policy_cls (XSVLA) for this dataset's dims; --init loads the VLM from the stage-1 checkpoint and reports the
+    transfer (App. A.1: theta_VLM(0) <- theta_CSD; the checkpoint's geometry and tokenizer, so no hub download)."""
     dims = dict(state_dim=ds.dim(cfg.state_key), action_dim=ds.dim(cfg.action_key),
                 num_cameras=len(image_keys), use_latent=not cfg.no_latent)
     init = cfg.init if cfg.init.lower() != "none" else None
@@ -271,10 +267,10 @@ def build_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], s
         if fill:
             print(f"model preset {cfg.preset}: " + ", ".join(f"{k} {getattr(model.XSVLAConfig, k)} -> {v}"
                                                             for k, v in fill.items()))
-        mcfg = model.XSVLAConfig.preset(cfg.preset, **({"vlm": init} if init else {}), **overrides, **dims)
+        mcfg = policy_cls.config_class.preset(cfg.preset, **({"vlm": init} if init else {}), **overrides, **dims)
         check_stats(stats, mcfg, cfg.state_key, cfg.action_key, f"dataset {ds.root}")
         torch.manual_seed(cfg.seed)  # the random parts (tiny VLM, expert, CVAE) start the same for a seed
-        policy = model.XSVLA(mcfg)
+        policy = policy_cls(mcfg)
         if init:
             print(model.format_transfer_report(model.load_csd_backbone(policy, init), init))
     except (TypeError, ValueError, OSError) as e:
@@ -292,14 +288,14 @@ def save_checkpoint(out: Path, policy, optimizer, step: int, train_config: dict,
             shutil.copyfile(metrics_path, tmp / "metrics.jsonl")
 
 
-def load_for_resume(out: Path, device):
+def load_for_resume(out: Path, device, policy_cls=model.XSVLA):
     """(policy, training state) from out/ (or the previous copy if a save was cut between its renames)."""
     old = out.with_name(f".{out.name}.old")
     ckpt = out if (out / TRAIN_STATE).exists() else old if (old / TRAIN_STATE).exists() else None
     if ckpt is None:
         raise SystemExit(f"lfm.py: --resume: no training checkpoint in {out} (no {TRAIN_STATE}); "
                          f"start without --resume")
-    policy = model.load_policy(ckpt, device)
+    policy = model.load_policy(ckpt, device, policy_cls=policy_cls)
     state = torch.load(ckpt / TRAIN_STATE, map_location=device, weights_only=True)
     return policy, state
 
@@ -329,7 +325,7 @@ def z_diagnostic(policy, batches, n_batches: int, seed: int, autocast) -> dict:
             torch.manual_seed(seed + i)
             actions = b["actions"]  # (B, S, A)
             tau = model.sample_tau(actions.shape[0], policy.cfg, actions.device)  # (B,)
-            eps = torch.randn_like(actions)
+            eps = policy.sample_noise(len(actions), device=actions.device)  # (B, S, A)
             modes = ("posterior", "zero", "prior") if policy.cfg.use_latent else ("posterior",)
             with autocast():
                 m = {mode: policy(b, eps=eps, tau=tau, z_mode=mode)[1] for mode in modes}  # paired: same tau, eps
@@ -483,9 +479,9 @@ class Trainer:
                 fh.close()
 
 
-def resume_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], device):
+def resume_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], device, policy_cls=model.XSVLA):
     """The checkpoint in --out and its training state, checked against this run's data and flags."""
-    policy, state = load_for_resume(Path(cfg.out), device)
+    policy, state = load_for_resume(Path(cfg.out), device, policy_cls)
     where = f"--resume {cfg.out}"
     check_stats(policy.stats, policy.cfg, cfg.state_key, cfg.action_key, where)
     want = {"use_latent": not cfg.no_latent, "num_cameras": len(image_keys),
@@ -504,15 +500,17 @@ def eval_batches_for(held_ds, n_batches: int, batch_size: int) -> list[list[int]
     return [idx[i:i + batch_size] for i in range(0, n, batch_size)]
 
 
-def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, command: str = "") -> Trainer:
-    """Data, policy (fresh, --init, or --resume), optimiser: everything checked before the first step."""
+def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, command: str = "",
+          policy_cls=model.XSVLA) -> Trainer:
+    """Data, policy (fresh, --init, or --resume), optimiser: everything checked before the first step. policy_cls:
+    model.XSVLA, or a study's subclass of it (analysis/z_dropout.py)."""
     say = print if rank == 0 else (lambda *a, **k: None)
     image_keys = [k.strip() for k in cfg.image_keys.split(",") if k.strip()]
     ds = open_dataset(cfg, image_keys, rank)
     train_eps, held_eps = data.split_episodes(ds.num_episodes, cfg.holdout_frac)
     start, state = 0, None
     if cfg.resume:
-        policy, state = resume_policy(cfg, overrides, ds, image_keys, device)
+        policy, state = resume_policy(cfg, overrides, ds, image_keys, device, policy_cls)
         start = int(state["step"])
         say(f"resuming {cfg.out} at step {start}" + (f" (model flags {sorted(overrides)} ignored: the checkpoint's "
                                                     f"config is used)" if overrides else ""))
@@ -523,7 +521,7 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, comm
             dist.broadcast_object_list(holder, src=0)
             stats = holder[0]
         with contextlib.redirect_stdout(sys.stdout if rank == 0 else open(os.devnull, "w")):
-            policy = build_policy(cfg, overrides, ds, image_keys, stats)
+            policy = build_policy(cfg, overrides, ds, image_keys, stats, policy_cls)
     policy.to(device)
     mcfg = policy.cfg
     make = lambda eps: data.ChunkDataset(ds, mcfg.chunk_size, image_keys, cfg.state_key, cfg.action_key, eps,
@@ -548,25 +546,27 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, comm
     return Trainer(cfg, policy, optimizer, train_ds, eval_set, device, rank, world, start, bf16, commands)
 
 
-def diagnose(cfg: TrainConfig, overrides: dict) -> dict:
+def diagnose(cfg: TrainConfig, overrides: dict, policy_cls=model.XSVLA) -> dict:
     """`--diagnose`: z_diagnostic() for an existing checkpoint, on the run's held-out frames."""
     if not (Path(cfg.out) / TRAIN_STATE).is_file():
         raise SystemExit(f"--diagnose: {cfg.out} is not an lfm.py checkpoint (no {TRAIN_STATE}); pass it with --out")
-    trainer = setup(cfg, overrides, 0, 1, runtime.resolve_device(cfg.device))
+    trainer = setup(cfg, overrides, 0, 1, runtime.resolve_device(cfg.device), policy_cls=policy_cls)
     res = {"checkpoint": cfg.out, "step": trainer.step, "split": "heldout" if cfg.holdout_frac > 0 else "train",
            "frames": sum(len(i) for i in trainer.eval_set[1]), **trainer.held_out_eval()}
     print(json.dumps(res))
     return res
 
 
-def main(argv=None):
-    cfg, overrides = parse_args(argv)
+def main(argv=None, policy_cls=model.XSVLA, prog: str = "lfm.py"):
+    """Stage 2 as the flags say. policy_cls: the policy class trained (a study's subclass of model.XSVLA brings its
+    config's flags); prog: the script named in the command saved with the checkpoint."""
+    cfg, overrides = parse_args(argv, policy_cls.config_class)
     if cfg.diagnose:
-        return diagnose(dataclasses.replace(cfg, resume=True), overrides)
+        return diagnose(dataclasses.replace(cfg, resume=True), overrides, policy_cls)
     rank, world, device = runtime.init_distributed(cfg.device, cfg.threads, cfg.num_workers)
     try:
         with runtime.sigterm_as_interrupt():
-            trainer = setup(cfg, overrides, rank, world, device, runtime.command_line("lfm.py", argv))
+            trainer = setup(cfg, overrides, rank, world, device, runtime.command_line(prog, argv), policy_cls)
             stop = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
             if trainer.step >= stop:
                 print(f"{cfg.out} is already at step {trainer.step} (>= {stop}); nothing to do")

@@ -90,8 +90,6 @@ class XSVLAConfig:
     cvae_heads: int = 8               # [silent; ACT 8]
     cvae_ff: int = 3200               # CVAE feed-forward width [silent; ACT 3200]
     cvae_dropout: float = 0.1         # App. A.2 names dropout; value [ACT 0.1]
-    z_dropout: float = 0.0            # [not in the paper] training only: this fraction of samples gets z = 0 instead
-                                      # of the posterior sample, so the deployment z = 0 is an input the decoder saw
     expert_width_ratio: float = 0.75  # expert width / VLM width [SmolVLA 0.75]
     self_attn_every: int = 2          # N: joint self-attention every N-th expert layer [silent; SmolVLA 2]
     num_steps: int = 10               # Euler steps at inference [silent; SmolVLA 10]
@@ -115,7 +113,6 @@ class XSVLAConfig:
                   (c.integrator in ("euler", "midpoint"), f"integrator must be euler|midpoint, got {c.integrator!r}"),
                   (c.beta_alpha > 0 and c.beta_beta > 0, "beta_alpha and beta_beta must be > 0"),
                   (0 < c.tau_max <= 1, f"tau_max must be in (0, 1], got {c.tau_max}"),
-                  (0 <= c.z_dropout <= 1, f"z_dropout must be in [0, 1], got {c.z_dropout}"),
                   (c.num_steps >= 1, f"num_steps must be >= 1, got {c.num_steps}")]
         for ok, msg in checks:
             if not ok:
@@ -132,7 +129,16 @@ class XSVLAConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "XSVLAConfig":
-        unknown = set(d) - {f.name for f in fields(cls)}
+        """The config from a dict (config.json's "xsvla"). Older checkpoints also record the study option z_dropout:
+        at 0 it is dropped; otherwise the checkpoint trained with it and loads only through analysis/z_dropout.py."""
+        names = {f.name for f in fields(cls)}
+        d = dict(d)
+        if "z_dropout" in d and "z_dropout" not in names:
+            if d["z_dropout"] != 0:
+                raise ValueError(f"XSVLAConfig: z_dropout {d['z_dropout']} is a study option, not the paper's model; "
+                                 f"load this checkpoint with analysis/z_dropout.py (python -m analysis.z_dropout)")
+            del d["z_dropout"]
+        unknown = set(d) - names
         if unknown:
             raise ValueError(f"XSVLAConfig has no field(s) {sorted(unknown)}")
         return cls(**d)
@@ -297,6 +303,8 @@ def repeat_prefix(p: Prefix, k: int) -> Prefix:
 
 # ----------------------------------------------------------------------------------------------- policy
 class XSVLA(nn.Module):
+    config_class = XSVLAConfig  # what from_pretrained reads config.json into (a study's subclass names its own)
+
     def __init__(self, cfg: XSVLAConfig, vlm=None, processor=None):
         super().__init__()
         self.cfg = cfg
@@ -406,7 +414,7 @@ class XSVLA(nn.Module):
         if flow_samples > 1:  # row b * K + k is draw k of sample b
             A, pad = A.repeat_interleave(flow_samples, 0), pad.repeat_interleave(flow_samples, 0)
             prefix = repeat_prefix(prefix, flow_samples)
-        eps = torch.randn_like(A) if eps is None else eps
+        eps = self.sample_noise(len(A), device=A.device) if eps is None else eps  # (B * K, S, A)
         tau = sample_tau(len(A), self.cfg, A.device) if tau is None else tau  # (B * K,)
         A_tau, u = interpolate(eps, A, tau)  # (1 - tau) eps + tau A,  A - eps
         v = self.velocity(prefix, A_tau, tau)
@@ -423,9 +431,7 @@ class XSVLA(nn.Module):
         None outside "posterior". z_mode: "posterior" (training: z = mu + sigma * eps', the reparameterisation),
         "zero" (z = 0, the deployment latent) or "prior" (z ~ N(0, I): a diagnostic -- a collapsed decoder trained on
         posterior samples has only seen z with norm near sqrt(latent_dim), never near 0, so "prior" separates that
-        typical-set effect from information). In training, cfg.z_dropout (a study option, 0 by default) zeroes
-        the posterior z of that fraction of samples, as classifier-free guidance drops its condition (the KL still
-        covers every sample)."""
+        typical-set effect from information)."""
         if z_mode not in ("posterior", "zero", "prior"):
             raise ValueError(f"z_mode must be 'posterior', 'zero' or 'prior', got {z_mode!r}")
         if not self.cfg.use_latent:
@@ -437,9 +443,16 @@ class XSVLA(nn.Module):
             return torch.randn(len(A), self.cfg.latent_dim, device=A.device, dtype=A.dtype), None, None
         mu, logvar = self.cvae(batch["state"], A, batch["action_is_pad"])
         z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)
-        if self.training and self.cfg.z_dropout > 0:
-            z = z.masked_fill(torch.rand(len(A), 1, device=z.device) < self.cfg.z_dropout, 0.0)
         return z, mu, logvar
+
+    def sample_noise(self, n: int, generator: torch.Generator | None = None, device=None) -> torch.Tensor:
+        """eps ~ N(0, I) of shape (n, S, A), the flow's noise end (tau = 0): where sampling starts and what training
+        interpolates from. Drawn from generator on its own device (from the global stream on device without one)
+        and returned on device, so a seeded CPU generator gives the same chunk noise on any device."""
+        shape = (n, self.cfg.chunk_size, self.cfg.action_dim)
+        if generator is None:
+            return torch.randn(shape, device=device)
+        return torch.randn(shape, generator=generator, device=generator.device).to(device)
 
     @torch.no_grad()
     def sample_actions(self, batch: dict, eps=None, num_steps: int | None = None, z=None):
@@ -450,7 +463,7 @@ class XSVLA(nn.Module):
             raise ValueError("sample_actions: z given to a policy with use_latent=False (no z token)")
         if self.cfg.use_latent and z is None:
             z = torch.zeros(B, self.cfg.latent_dim, device=dev)
-        eps = torch.randn(B, self.cfg.chunk_size, self.cfg.action_dim, device=dev) if eps is None else eps
+        eps = self.sample_noise(B, device=dev) if eps is None else eps
         prefix = self.encode_prefix(batch, z)
         return integrate(lambda A_tau, tau: self.velocity(prefix, A_tau, tau), eps.float(),
                          num_steps or self.cfg.num_steps, self.cfg.integrator)
@@ -487,7 +500,7 @@ class XSVLA(nn.Module):
         if not (ckpt / "config.json").exists():
             raise FileNotFoundError(f"{ckpt}: no config.json (expected a folder written by XSVLA.save_pretrained)")
         meta = json.loads((ckpt / "config.json").read_text())
-        cfg = XSVLAConfig.from_dict(meta["xsvla"])
+        cfg = cls.config_class.from_dict(meta["xsvla"])
         vlm = SmolVLMForConditionalGeneration(SmolVLMConfig.from_dict(meta["vlm_config"]))
         processor = load_processor(ckpt) if (ckpt / "processor_config.json").exists() else None
         policy = cls(cfg, vlm, processor)
@@ -498,14 +511,15 @@ class XSVLA(nn.Module):
         return policy.to(device)
 
 
-def load_policy(path, device="cpu", want: dict | None = None) -> XSVLA:
-    """The one policy loader: XSVLA.from_pretrained with the checks that turn a wrong folder into one clear message
-    (no checkpoint, not loadable, config fields other than `want`, no normalisation stats for state and action)."""
+def load_policy(path, device="cpu", want: dict | None = None, policy_cls: type[XSVLA] = XSVLA) -> XSVLA:
+    """The one policy loader: policy_cls.from_pretrained (XSVLA, or a study's subclass of it) with the checks that
+    turn a wrong folder into one clear message (no checkpoint, not loadable, config fields other than `want`, no
+    normalisation stats for state and action)."""
     if not (Path(path) / "config.json").is_file():
         raise SystemExit(f"--ckpt {path}: no checkpoint there (expected a folder with config.json written by "
                          f"`python lfm.py`)")
     try:
-        policy = XSVLA.from_pretrained(path, device=str(device))
+        policy = policy_cls.from_pretrained(path, device=str(device))
     except Exception as e:
         raise SystemExit(f"--ckpt {path}: cannot load as an XS-VLA checkpoint ({type(e).__name__}: {e})")
     bad = {k: getattr(policy.cfg, k) for k, v in (want or {}).items() if getattr(policy.cfg, k) != v}

@@ -9,9 +9,8 @@ Protocol (choices where the paper is silent, with their source):
 - Episode e of task t uses fixed init state (seed + e) % 50 of that task (LIBERO ships 50 per task; the tabletop
   suite has tabletop.NUM_INIT_STATES = 50) and seed SeedSequence(seed, crc32(suite), t, e) for the flow noise,
   the random actions and the expert's style (seed % 3) and jitter.
-- The policy is put in eval mode once. Each call to sample_actions yields a chunk (z = 0, Euler over tau;
-  `--latent prior` draws z ~ N(0, I) per chunk instead, after the chunk's noise, from the episode's generator: not
-  the paper's rule, a check of whether z = 0 itself costs a collapsed-latent policy anything); the
+- The policy is put in eval mode once. Each call to sample_actions yields a chunk (z = 0, Euler over tau, from
+  the flow noise of the episode's generator; analysis/prior_eval.py runs this loop with z ~ N(0, I)); the
   first n_action_steps actions are unnormalised with the checkpoint's stats, clipped to [-1, 1] and executed from
   an action queue that is cleared at every episode start (SmolVLA's select_action queue). `--binary_gripper`
   executes the gripper command's sign instead, as OpenVLA's LIBERO evaluation does (off by default: SmolVLA's
@@ -105,7 +104,6 @@ class EvalConfig:
     n_action_steps: int = 0  # actions executed per predicted chunk (0: the checkpoint's)
     num_steps: int = 0  # Euler steps per chunk (0: the checkpoint's)
     binary_gripper: bool = False  # execute the gripper command's sign (+1 close, -1 open; OpenVLA's LIBERO eval)
-    latent: str = "zero"  # z at inference: zero (the paper) | prior (z ~ N(0, I) per chunk: a collapsed-latent check)
     max_steps: int = 0  # cap on the per-episode steps below the suite limit (0: suite limit; for smoke runs)
     render_size: int = 0  # simulator camera resolution (0: suite default, tabletop 128, LIBERO 256)
     settle_steps: int = 10  # LIBERO no-op steps before the policy acts (LIBERO's evaluation convention)
@@ -136,8 +134,6 @@ class EvalConfig:
             raise SystemExit(f"--layouts {self.layouts!r}: expected one of {', '.join(tabletop.LAYOUTS)}")
         if self.demo_layouts and not self.suite.startswith("tabletop"):
             raise SystemExit("--demo_layouts: recorded layouts exist for tabletop_* suites only")
-        if self.latent not in ("zero", "prior"):
-            raise SystemExit(f"--latent {self.latent!r}: expected zero or prior")
         if self.device not in ("auto", "cpu", "cuda"):
             raise SystemExit(f"--device {self.device!r}: expected auto, cpu or cuda")
 
@@ -207,11 +203,8 @@ def load_checkpoint(path: str, device: str):
 class ModelPolicy:
     """XS-VLA closed-loop wrapper: obs -> batch -> sample_actions -> unnormalise -> clip -> action queue."""
     def __init__(self, policy, n_action_steps: int = 0, num_steps: int = 0, device: str = "cpu",
-                 binary_gripper: bool = False, latent: str = "zero"):
+                 binary_gripper: bool = False):
         self.policy, self.cfg, self.device, self.binary_gripper = policy, policy.cfg, device, binary_gripper
-        if latent == "prior" and not self.cfg.use_latent:
-            raise SystemExit("--latent prior: this checkpoint has no latent (trained with --no_latent)")
-        self.latent = latent
         self.n_action_steps = n_action_steps or self.cfg.n_action_steps
         if not 1 <= self.n_action_steps <= self.cfg.chunk_size:
             raise SystemExit(f"--n_action_steps {self.n_action_steps}: must be in [1, chunk_size={self.cfg.chunk_size}]")
@@ -237,13 +230,14 @@ class ModelPolicy:
         return {"images": images.to(self.device), "state": state[None].to(self.device),  # (1, state_dim)
                 "lang_tokens": self.lang[0], "lang_mask": self.lang[1]}
 
+    def sample_chunk(self, batch: dict) -> torch.Tensor:
+        """One normalised chunk (1, chunk, action_dim) from the episode's flow noise, with the paper's z = 0."""
+        noise = self.policy.sample_noise(1, self.gen, self.device)
+        return self.policy.sample_actions(batch, eps=noise, num_steps=self.num_steps)
+
     def act(self, obs: dict, env) -> np.ndarray:
         if not self.queue:
-            noise = torch.randn((1, self.cfg.chunk_size, self.cfg.action_dim), generator=self.gen)
-            z = torch.randn((1, self.cfg.latent_dim), generator=self.gen).to(self.device) \
-                if self.latent == "prior" else None  # None: the paper's z = 0
-            chunk = self.policy.sample_actions(self.batch(obs), eps=noise.to(self.device),
-                                               num_steps=self.num_steps, z=z)  # (1, chunk, action_dim)
+            chunk = self.sample_chunk(self.batch(obs))  # (1, chunk, action_dim)
             chunk = self.norm.unnormalize(lerobot.ACTION_KEY, chunk[0].float().cpu()).clamp(-1.0, 1.0)
             if self.binary_gripper:  # a command between -1 and 1 half-opens the fingers; its sign decides instead
                 chunk[:, -1] = torch.where(chunk[:, -1] > 0, 1.0, -1.0)
@@ -251,14 +245,15 @@ class ModelPolicy:
         return self.queue.popleft()
 
 
-def build_policy(cfg: EvalConfig):
+def build_policy(cfg: EvalConfig, wrapper=ModelPolicy):
+    """The closed-loop policy of cfg; for --policy model, wrapper (ModelPolicy, or a study's subclass) around the
+    checkpoint."""
     if cfg.policy != "model":
         return ExpertPolicy() if cfg.policy == "expert" else RandomPolicy()
     device = ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else cfg.device
     if device == "cuda" and "LOCAL_RANK" in os.environ:  # torchrun: one GPU per rank
         device = f"cuda:{int(os.environ['LOCAL_RANK']) % torch.cuda.device_count()}"
-    return ModelPolicy(load_checkpoint(cfg.ckpt, device), cfg.n_action_steps, cfg.num_steps, device,
-                       cfg.binary_gripper, cfg.latent)
+    return wrapper(load_checkpoint(cfg.ckpt, device), cfg.n_action_steps, cfg.num_steps, device, cfg.binary_gripper)
 
 
 # ----------------------------------------------------------------------------- episodes
@@ -315,12 +310,11 @@ def job_key(r: dict) -> tuple:
 _W: dict = {}  # per-process worker state: cfg, policy, the current env, setup time
 
 
-def _worker_init(cfg_dict: dict):
-    cfg = EvalConfig(**cfg_dict)
+def _worker_init(cfg: EvalConfig, wrapper):
     if cfg.threads or cfg.workers > 1 or int(os.environ.get("WORLD_SIZE", "1")) > 1:
         torch.set_num_threads(cfg.threads or 1)
     t0 = time.perf_counter()
-    _W.update(cfg=cfg, policy=build_policy(cfg), key=None, env=None)
+    _W.update(cfg=cfg, policy=build_policy(cfg, wrapper), key=None, env=None)
     _W["setup_s"] = time.perf_counter() - t0
 
 
@@ -408,7 +402,7 @@ def rollout(env, policy, obs: dict, limit: int, res: dict, video) -> dict:
     return obs
 
 
-def run_local(cfg: EvalConfig, jobs: list[dict], desc: str = "eval") -> list[dict]:
+def run_local(cfg: EvalConfig, jobs: list[dict], desc: str = "eval", wrapper=ModelPolicy) -> list[dict]:
     """Run jobs in this process (workers == 1) or in a spawn pool; results sorted by episode key.
 
     Ctrl-C or SIGTERM stops the workers at once and exits with one line; no partial JSON is written (a partial
@@ -419,11 +413,11 @@ def run_local(cfg: EvalConfig, jobs: list[dict], desc: str = "eval") -> list[dic
     try:
         with runtime.sigterm_as_interrupt():
             if cfg.workers > 1:
-                pool = mp.get_context("spawn").Pool(cfg.workers, _pool_init, (dataclasses.asdict(cfg),))
+                pool = mp.get_context("spawn").Pool(cfg.workers, _pool_init, (cfg, wrapper))
                 chunk = max(1, min(cfg.episodes_per_task, len(jobs) // (2 * cfg.workers)))  # whole tasks where possible
                 it = pool.imap_unordered(_run_job_timed, jobs, chunksize=chunk)
             else:
-                _worker_init(dataclasses.asdict(cfg))
+                _worker_init(cfg, wrapper)
                 it = map(_run_job_timed, jobs)
             for r in it:
                 results.append(r)
@@ -444,13 +438,13 @@ def run_local(cfg: EvalConfig, jobs: list[dict], desc: str = "eval") -> list[dic
     return sorted(results, key=job_key)
 
 
-def _pool_init(cfg_dict: dict):
+def _pool_init(cfg: EvalConfig, wrapper):
     """A pool worker leaves Ctrl-C to its parent, which terminates the pool (no traceback per worker), and frees
     its simulator's GL context on a clean exit, before the interpreter's own exit hooks have torn EGL down (left
     to those, the renderer's finalizer printed an EGL_NOT_INITIALIZED traceback from every worker)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     mp.util.Finalize(None, _drop_env, exitpriority=0)
-    _worker_init(cfg_dict)
+    _worker_init(cfg, wrapper)
 
 
 def _run_job_timed(job: dict) -> dict:
@@ -471,10 +465,10 @@ def distributed() -> tuple[int, int]:
     return torch.distributed.get_rank(), world
 
 
-def run_episodes(cfg: EvalConfig) -> list[dict]:
+def run_episodes(cfg: EvalConfig, wrapper=ModelPolicy) -> list[dict]:
     """All episodes of the run: sharded over torchrun ranks, each shard over local workers, gathered everywhere."""
     rank, world = distributed()
-    mine = run_local(cfg, make_jobs(cfg)[rank::world], desc=f"eval[{rank}/{world}]" if world > 1 else "eval")
+    mine = run_local(cfg, make_jobs(cfg)[rank::world], f"eval[{rank}/{world}]" if world > 1 else "eval", wrapper)
     if world == 1:
         return mine
     gathered = [None] * world
@@ -509,7 +503,7 @@ def summarize(cfg: EvalConfig, results: list[dict], config: dict, timing: dict) 
     return out
 
 
-def run_config(cfg: EvalConfig, argv: list[str]) -> dict:
+def run_config(cfg: EvalConfig, argv: list[str], prog: str = "sim_eval.py") -> dict:
     """Command line, flags, versions, checkpoint + train config (read without loading weights)."""
     import mujoco
     versions = {"python": sys.version.split()[0], "torch": torch.__version__, "mujoco": mujoco.__version__}
@@ -518,19 +512,25 @@ def run_config(cfg: EvalConfig, argv: list[str]) -> dict:
         raw = json.loads((Path(cfg.ckpt) / "config.json").read_text())
         ckpt = {"path": str(Path(cfg.ckpt).resolve()), "model_config": raw.get("xsvla"),
                 "train_config": raw.get("train_config") or None}
-    return {"command": runtime.command_line("sim_eval.py", argv), "eval": dataclasses.asdict(cfg),
+    return {"command": runtime.command_line(prog, argv), "eval": dataclasses.asdict(cfg),
             "world_size": int(os.environ.get("WORLD_SIZE", "1")), "versions": versions, "checkpoint": ckpt}
 
 
 def main(argv: list[str] | None = None) -> dict | None:
     argv = sys.argv[1:] if argv is None else argv
-    cfg = parse_args(argv)
+    return run_eval(parse_args(argv), argv)
+
+
+def run_eval(cfg: EvalConfig, argv: list[str], wrapper=ModelPolicy, prog: str = "sim_eval.py") -> dict | None:
+    """The evaluation cfg describes -> its results (rank 0; None elsewhere), written to cfg.json and printed.
+    wrapper: the closed-loop class around a checkpoint (a study's subclass of ModelPolicy, analysis/prior_eval.py);
+    prog: the script named in the recorded command."""
     if cfg.policy == "model" and not (Path(cfg.ckpt) / "config.json").is_file():
         load_checkpoint(cfg.ckpt, "cpu")  # the clear "no checkpoint" message, before any worker starts
     if any(s in LIBERO_STEP_LIMITS for s in expand_suites(cfg.suite)):
         import_libero()
     t0 = time.perf_counter()
-    results = run_episodes(cfg)
+    results = run_episodes(cfg, wrapper)
     wall = time.perf_counter() - t0
     rank, world = distributed()
     if world > 1:
@@ -542,7 +542,7 @@ def main(argv: list[str] | None = None) -> dict | None:
     timing = {"wall_s": wall, "setup_s": setup, "policy_s": pol, "sim_s": sim, "cpu_s": cpu, "steps": steps,
               "policy_ms_per_step": 1e3 * pol / max(steps, 1), "sim_ms_per_step": 1e3 * sim / max(steps, 1),
               "episodes_per_min": 60 * len(results) / max(wall, 1e-9)}
-    out = summarize(cfg, results, run_config(cfg, argv), timing)
+    out = summarize(cfg, results, run_config(cfg, argv, prog), timing)
     validate_results(out)
     if cfg.video_dir:
         for s in out["suites"]:

@@ -145,7 +145,7 @@ def main():
     n_total = n_train + n_frozen
     print(f"{bc.preset}: {n_total / 1e6:.1f}M parameters ({n_train / 1e6:.1f}M trainable), built in {build_s:.1f} s")
     one = make_batch(policy, 1, device)
-    noise = torch.randn(1, policy.cfg.chunk_size, policy.cfg.action_dim, device=device)
+    noise = policy.sample_noise(1, device=device)
     policy.eval()
     latency = {}
     for precision in ("fp32", "bf16"):

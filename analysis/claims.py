@@ -103,7 +103,7 @@ CLAIMS = (
      sum((new_layouts(f"spatial100_aim4_6k_tiny64wvanilla{s}") for s in ("", "_s1")), ()), "XS-VLA (CSD + LFM, one "
      "seed) vs the two no-CSD, no-latent seeds pooled, off-centre grasps, spatial suite, new layouts 0-39", "Spatial",
      ("xsvla", "vanilla")),
-    # the same XS-VLA checkpoint sampled with z ~ N(0, I) per chunk instead of the paper's z = 0 (--latent prior)
+    # the same XS-VLA checkpoint sampled with z ~ N(0, I) per chunk instead of the paper's z = 0 (analysis.prior_eval)
     ("spatial100_aim4_6k_tiny64wxsvla_zprior_train_layouts", "spatial100_aim4_6k_tiny64wxsvla_train_layouts",
      "z ~ N(0, I) vs z = 0 at inference, the XS-VLA checkpoint above, spatial suite, its training layouts",
      "Spatial", None),
@@ -130,7 +130,7 @@ CLAIMS = (
     (new_layouts("spatial100_aim4_6k_tiny64wxsvla"), new_layouts("spatial100_aim4_6k_tiny64wlfm"), "CSD with LFM "
      "(both runs with the latent on, seed 0), off-centre grasps, spatial suite, new layouts 0-39 pooled", "Spatial",
      ("xsvla", "lfm_only")),
-    # the LFM-only checkpoint sampled with z ~ N(0, I) (--latent prior), and both latent runs that way
+    # the LFM-only checkpoint sampled with z ~ N(0, I) (analysis/prior_eval.py), and both latent runs that way
     ("spatial100_aim4_6k_tiny64wlfm_zprior_train_layouts", "spatial100_aim4_6k_tiny64wlfm_train_layouts",
      "z ~ N(0, I) vs z = 0 at inference, the LFM-only checkpoint above, spatial suite, its training layouts",
      "Spatial", None),

@@ -95,7 +95,7 @@ def probe(cfg: ProbeConfig) -> dict:
             dwell = torch.tensor([ph == "dwell" for _, ph in part])
             state = torch.where(dwell[:, None], perturb(items["state"], norm, cfg.dz, cfg.fingers), items["state"])  # 4.
             tokens, mask = policy.tokenize(list(items["task"]))
-            noise = torch.randn((len(part), policy.cfg.chunk_size, policy.cfg.action_dim), generator=gen)
+            noise = policy.sample_noise(len(part), gen)  # (B, chunk, action_dim)
             chunk = policy.sample_actions({"images": items["images"], "state": state, "lang_tokens": tokens,
                                            "lang_mask": mask}, eps=noise)  # (B, chunk, action_dim)
             opens += (norm.unnormalize(lerobot.ACTION_KEY, chunk[:, 0].float())[:, -1] < 0).tolist()

@@ -1,5 +1,6 @@
-"""A random LeRobot-format dataset for the training tests (no simulator needed)."""
+"""Random inputs for the tests (no simulator needed): a LeRobot-format dataset, a model batch."""
 import numpy as np
+import torch
 
 from sim import record
 from xsvla import lerobot
@@ -22,3 +23,17 @@ def write_random_dataset(root, n_episodes: int, frames: int, tasks: list[str], s
         writer.add_episode(cols, tasks[ep % len(tasks)], operator_id=ep % 3, **style)
     writer.close()
     return str(root)
+
+
+SMALL = dict(image_size=64, chunk_size=8, n_action_steps=4, latent_dim=8, cvae_layers=1, cvae_ff=256)  # tiny, smaller
+
+
+def make_batch(policy, B=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    cfg = policy.cfg
+    tokens, mask = policy.tokenize(["pick up the red cube left of the plate", "push the blue ball"][:B])
+    pad = torch.zeros(B, cfg.chunk_size, dtype=torch.bool)
+    pad[0, -3:] = True  # episode ended 3 steps before the chunk's end
+    return dict(images=torch.rand(B, cfg.num_cameras, 3, cfg.image_size, cfg.image_size, generator=g),
+                lang_tokens=tokens, lang_mask=mask, state=torch.randn(B, cfg.state_dim, generator=g),
+                actions=torch.randn(B, cfg.chunk_size, cfg.action_dim, generator=g), action_is_pad=pad)

@@ -8,21 +8,10 @@ import pytest
 import torch
 
 import model as M
+from synthetic import SMALL, make_batch
 from xsvla import backbone
 
 TINY_TOKENIZER_SHA256 = "57ad23fe3126d2076ff222632e9eb99737ec1c2cc8aedae5b375643d7437b559"  # tokenizers 0.23.3
-SMALL = dict(image_size=64, chunk_size=8, n_action_steps=4, latent_dim=8, cvae_layers=1, cvae_ff=256)
-
-
-def make_batch(policy, B=2, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    cfg = policy.cfg
-    tokens, mask = policy.tokenize(["pick up the red cube left of the plate", "push the blue ball"][:B])
-    pad = torch.zeros(B, cfg.chunk_size, dtype=torch.bool)
-    pad[0, -3:] = True  # episode ended 3 steps before the chunk's end
-    return dict(images=torch.rand(B, cfg.num_cameras, 3, cfg.image_size, cfg.image_size, generator=g),
-                lang_tokens=tokens, lang_mask=mask, state=torch.randn(B, cfg.state_dim, generator=g),
-                actions=torch.randn(B, cfg.chunk_size, cfg.action_dim, generator=g), action_is_pad=pad)
 
 
 @pytest.fixture(scope="module")
@@ -88,21 +77,16 @@ def test_sample_actions_z_defaults_to_zero_and_is_used(policy):
         blind.sample_actions(make_batch(blind), num_steps=1, z=zeros)
 
 
-def test_z_dropout_feeds_z_zero_in_training_only():
-    torch.manual_seed(0)
-    policy = M.XSVLA(M.XSVLAConfig.preset("tiny", z_dropout=1.0, **SMALL))
-    batch, noise, tau = make_batch(policy), torch.randn(2, policy.cfg.chunk_size, policy.cfg.action_dim), torch.rand(2)
-    flow = lambda mode: policy(batch, eps=noise, tau=tau, z_mode=mode)[1]["flow_loss"]
-    policy.train()
-    dropped, zero = flow("posterior"), flow("zero")
-    assert torch.equal(dropped, zero)  # every sample's z replaced by 0
-    policy.eval()
-    assert not torch.allclose(flow("posterior"), flow("zero"))  # diagnostics keep the posterior z
-    policy.cfg.z_dropout = 0.0
-    policy.train()
-    assert not torch.allclose(flow("posterior"), zero)
-    with pytest.raises(ValueError, match="z_dropout"):
-        M.XSVLAConfig.preset("tiny", z_dropout=1.5)
+def test_sample_noise_is_the_chunk_noise_sample_actions_starts_from(policy):
+    g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    eps = policy.sample_noise(3, g1)
+    assert eps.shape == (3, policy.cfg.chunk_size, policy.cfg.action_dim)
+    assert torch.equal(eps, policy.sample_noise(3, g2))  # reproducible from its generator
+    batch = make_batch(policy)
+    torch.manual_seed(1)
+    drawn = policy.sample_actions(batch, num_steps=2)
+    torch.manual_seed(1)
+    assert torch.equal(drawn, policy.sample_actions(batch, eps=policy.sample_noise(2), num_steps=2))
 
 
 def test_cached_prefix_equals_recomputed_prefix(policy):

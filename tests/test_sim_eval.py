@@ -30,18 +30,6 @@ def episodes(out):
     return [ep for s in out["suites"].values() for t in s["tasks"] for ep in t["results"]]
 
 
-@pytest.fixture(scope="module")
-def tiny_ckpt(tmp_path_factory):
-    """A random-init tiny policy saved the way lfm.py saves one (config, weights, stats, processor)."""
-    torch.manual_seed(0)
-    policy = model.XSVLA(model.XSVLAConfig.preset("tiny"))
-    stats = {lerobot.STATE_KEY: {"mean": [0.0] * 8, "std": [0.1] * 8},
-             lerobot.ACTION_KEY: {"mean": [0.0] * 7, "std": [0.5] * 7}}
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.ckpt"
-    policy.save_pretrained(path, stats=stats, train_config={"steps": 0, "note": "random init"})
-    return str(path)
-
-
 def test_expert_scores_high_and_results_validate(tmp_path):
     out = run(tmp_path, "--policy", "expert", "--suite", "tabletop_all", "--episodes_per_task", "2", "--workers", "2")
     assert list(out["suites"]) == list(tabletop.SUITES)
@@ -161,16 +149,6 @@ def test_model_wrapper_batch_queue_and_clipping(tiny_ckpt, monkeypatch):
     wrapper.act(obs, env)
     assert len(calls) == 4 and torch.equal(calls[3][1], calls[0][1])  # queue cleared, noise reproducible
     assert all(c[2] is None for c in calls)  # the paper's z = 0 (sample_actions' default)
-    prior = sim_eval.ModelPolicy(policy, n_action_steps=5, latent="prior")
-    for _ in range(2):
-        prior.reset(env, seed=11)
-        prior.act(obs, env)
-    (_, n1, z1), (_, n2, z2) = calls[-2:]
-    assert z1.shape == (1, policy.cfg.latent_dim) and torch.equal(z1, z2) and z1.abs().sum() > 0  # per episode seed
-    assert torch.equal(n1, calls[0][1])  # the chunk noise is drawn first, as with z = 0
-    blind = model.XSVLA(model.XSVLAConfig.preset("tiny", use_latent=False))
-    with pytest.raises(SystemExit, match="--latent prior: this checkpoint has no latent"):
-        sim_eval.ModelPolicy(blind, latent="prior")
     binary = sim_eval.ModelPolicy(policy, n_action_steps=5, binary_gripper=True)
     binary.reset(env, seed=11)
     got = binary.act(obs, env)
@@ -264,8 +242,6 @@ def test_wilson_interval_and_clear_errors(tmp_path):
         sim_eval.main(["--policy", "random", "--suite", "tabletop_goal", "--tasks", "12"])
     with pytest.raises(SystemExit, match="task ids must be in"):
         sim_eval.main(["--policy", "random", "--suite", "tabletop_goal", "--tasks", "1,x"])
-    with pytest.raises(SystemExit, match="--latent 'mean': expected zero or prior"):
-        sim_eval.main(["--latent", "mean"])
 
 
 def test_missing_libero_is_one_clear_message(monkeypatch):

@@ -1,0 +1,59 @@
+"""Closed loop with z ~ N(0, I) per chunk instead of the paper's z = 0: does the deployment z = 0 itself cost a policy?
+
+A decoder trained on posterior samples of a collapsed latent (posterior = prior) has seen z with norm near
+sqrt(latent_dim), never near 0, so z = 0 is an input outside its training; lfm.py's held-out diagnostic shows
+that as a z = 0 gap with no prior gap. This runs sim_eval.py's protocol unchanged (its flags, episodes, seeds,
+workers and results JSON) with one difference, in the closed-loop wrapper: each chunk's z is drawn from N(0, I),
+from the episode's generator after that chunk's flow noise, so the noise is the one sim_eval.py draws for the same
+episode and the two runs pair episode by episode (`--latent zero` is sim_eval.py's run itself, from this entry
+point). The results JSON records "latent" in its "eval" flags; sim_eval.py's results format, its checks and
+analysis/results.py's tables read it as they read sim_eval.py's own, and the files written when this was
+`sim_eval.py --latent prior` the same way.
+
+    python -m analysis.prior_eval --ckpt lfm.ckpt --workers 2 --json results/sim/lfm_zprior.json
+    python -m analysis.prior_eval --ckpt runs/spatial100.ckpt --suite tabletop_spatial --demo_layouts demos/spatial100
+"""
+import sys
+from dataclasses import dataclass
+
+import torch
+
+import sim_eval
+from xsvla import runtime
+
+
+@dataclass
+class PriorEvalConfig(sim_eval.EvalConfig):
+    latent: str = "prior"  # z at inference: prior (z ~ N(0, I) per chunk) | zero (the paper's: sim_eval.py's run)
+
+    def __post_init__(self):
+        if self.latent not in ("zero", "prior"):
+            raise SystemExit(f"--latent {self.latent!r}: expected zero or prior")
+        super().__post_init__()
+        if self.policy != "model":
+            raise SystemExit(f"--policy {self.policy}: prior_eval samples a checkpoint's latent (--policy model)")
+        self.json = self.json or f"runs/sim_eval/{self.suite}_z{self.latent}.json"
+
+
+class PriorZPolicy(sim_eval.ModelPolicy):
+    """sim_eval.ModelPolicy with z ~ N(0, I) for every chunk, drawn from the episode's generator after its noise."""
+    def __init__(self, policy, *args, **kwargs):
+        if not policy.cfg.use_latent:
+            raise SystemExit("--latent prior: this checkpoint has no latent (trained with --no_latent)")
+        super().__init__(policy, *args, **kwargs)
+
+    def sample_chunk(self, batch: dict) -> torch.Tensor:
+        noise = self.policy.sample_noise(1, self.gen, self.device)  # first, as sim_eval.py draws it
+        z = torch.randn((1, self.cfg.latent_dim), generator=self.gen).to(self.device)  # (1, Z)
+        return self.policy.sample_actions(batch, eps=noise, num_steps=self.num_steps, z=z)
+
+
+def main(argv: list[str] | None = None) -> dict | None:
+    argv = sys.argv[1:] if argv is None else argv
+    cfg = runtime.parse(PriorEvalConfig, argv, doc=__doc__)[0]
+    wrapper = PriorZPolicy if cfg.latent == "prior" else sim_eval.ModelPolicy
+    return sim_eval.run_eval(cfg, argv, wrapper, prog="-m analysis.prior_eval")
+
+
+if __name__ == "__main__":
+    main()
