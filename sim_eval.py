@@ -522,7 +522,7 @@ def main(argv: list[str] | None = None) -> dict | None:
 
 
 def run_eval(cfg: EvalConfig, argv: list[str], wrapper=ModelPolicy, prog: str = "sim_eval.py") -> dict | None:
-    """The evaluation cfg describes -> its results (rank 0; None elsewhere), written to cfg.json and printed.
+    """The evaluation cfg describes -> its results (rank 0; None elsewhere), written to --json and printed.
     wrapper: the closed-loop class around a checkpoint (a study's subclass of ModelPolicy, analysis/prior_eval.py);
     prog: the script named in the recorded command."""
     if cfg.policy == "model" and not (Path(cfg.ckpt) / "config.json").is_file():

@@ -10,7 +10,6 @@ import pytest
 import torch
 
 import data
-import model
 import sim_eval
 from sim import libero_env, record, results_format, tabletop, video
 from xsvla import lerobot
