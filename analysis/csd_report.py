@@ -130,11 +130,11 @@ def csd_summary_md(csd: list[tuple[Path, dict]], link) -> list[str]:
     names = [n for _, res in csd for n in res["manifests"] if n not in ("natural", "balanced")]
     names = ["natural", "balanced", *dict.fromkeys(names)]
     score = lambda m: f"{pct(m['model']['micro'], 1)} / {pct(m['model']['macro'], 1)}"
-    rows = [[code(res["checkpoint"]), str(res.get("dataset", "?")),
+    rows = [[code(res["checkpoint"]), str(res.get("dataset", "?")), res.get("layouts", "random"),  # older: random
              *(score(res["manifests"][n]) if n in res["manifests"] else "-" for n in names),
              pct(res['manifests']['natural']['majority']['micro'], 1) if 'natural' in res['manifests'] else '-',
              link(path.with_suffix(".md") if path.with_suffix(".md").is_file() else path)] for path, res in csd]
-    return table(["checkpoint", "dataset", *(f"{n}: micro / macro %" for n in names), "natural majority %", "file"],
+    return table(["checkpoint", "dataset", "layouts", *(f"{n}: micro / macro %" for n in names), "natural majority %", "file"],
                  rows)
 
 
