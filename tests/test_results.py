@@ -271,8 +271,8 @@ def test_results_md_keeps_every_csd_table_and_the_readme_none(tree):
     full = results.main(["--results", str(tree / "results"), "--readme", str(readme)])
     text = readme.read_text()
     md = full  # every checkpoint's summary row, in load order (default first)
-    assert row(md, "`csd.ckpt`")[:5] == ["`csd.ckpt`", "demos/tabletop", "37.8 / 18.9", "-", "15.0"]
-    assert row(md, "`mid.ckpt`")[2] == "50.0 / 25.0"
+    assert row(md, "`csd.ckpt`")[:6] == ["`csd.ckpt`", "demos/tabletop", "random", "37.8 / 18.9", "-", "15.0"]
+    assert row(md, "`mid.ckpt`")[3] == "50.0 / 25.0"
     assert md.index("| `csd.ckpt` |") < md.index("| `best.ckpt` |") < md.index("| `mid.ckpt` |")
     assert row(md, "`mid.ckpt`")[-1] == "csd/b_mid/results.md"  # its own markdown where there is one (from results/)
     assert row(md, "`best.ckpt`")[-1] == "csd/a_best/results.json"
