@@ -45,6 +45,9 @@ without padding the training prompt's rows to App. B's longer prompt).
     python csd.py --dataset HuggingFaceVLA/libero --max_episodes 100 --teacher Qwen/Qwen3-VL-4B-Instruct \\
         --vlm HuggingFaceTB/SmolVLM2-256M-Video-Instruct  # paper scale
     torchrun --nproc_per_node 8 csd.py --vlm HuggingFaceTB/SmolVLM2-256M-Video-Instruct ...
+    python csd.py --preset paper --pretrained false --smoke --dataset demos/libero_standin  # paper geometry offline
+`--pretrained false`: the student's geometry with random weights and, without the hub, a stand-in tokenizer
+(xsvla/backbone.py; announced): a shape, dtype and memory check of the paper scale, its numbers meaningless.
 """
 from __future__ import annotations
 
@@ -91,7 +94,8 @@ def parse_label(text: str) -> str | None:
 @dataclass
 class CSDConfig:
     preset: str = "auto"  # auto (tiny for --vlm tiny, else paper) | tiny | tiny_1h | paper
-    vlm: str = "tiny"  # student: "tiny" (or tiny64 ..., backbone.TINY_GEOMETRIES) or a SmolVLM hub id / folder
+    vlm: str = "tiny"  # student: "tiny" (or tiny64 ..., backbone.TINY_GEOMETRIES) or a SmolVLM hub id / folder (paper: SmolVLM2-256M)
+    pretrained: bool = True  # false: random weights from the student's config, hub processor or a stand-in (offline shape check)
     dataset: str = record.DEFAULT_DATASET  # LeRobot dataset folder or hub id (the default is recorded if missing)
     image_key: str = lerobot.LIBERO_IMAGE_KEYS[0]  # the camera the teacher and student see (agentview)
     teacher: str = "oracle"  # oracle | a Qwen3-VL hub id or folder
@@ -154,7 +158,7 @@ class CSDConfig:
 
 
 PRESETS = {  # each lists only what it changes from the fields' defaults (App. A.1)
-    "paper": {},
+    "paper": {"vlm": backbone.PAPER_VLM},  # App. A.1's student, SmolVLM2-256M-Video-Instruct
     "tiny": {"steps": 3000, "batch_size": 16, "lr": 3e-4, "warmup_steps": 100, "schedule": "cosine",
              "freeze_vision": False, "save_every": 1000, "eval_prompt_frac": 0.5, "eval_every": 500,
              "eval_every_frames": 128},
@@ -324,17 +328,17 @@ def backward_step(net, batch: dict, label_smoothing: float, amp, sync_last_only:
 
 
 # ----------------------------------------------------------------------------- training
-def load_student(name: str, image_size: int, seed: int, corpus=()):
+def load_student(name: str, image_size: int, seed: int, corpus=(), pretrained: bool = True):
     """(vlm, processor) from backbone.load_vlm: "tiny" (seeded random init; its tokenizer also learns `corpus`, the
-    prompts and instructions, so they cost fewer tokens), a hub id or a CSD checkpoint (its own tokenizer)."""
+    prompts and instructions, so they cost fewer tokens), a hub id or a CSD checkpoint (its own tokenizer);
+    pretrained=False: random weights, and where no real processor can be had a stand-in that also learns `corpus`."""
     torch.manual_seed(seed)
     try:
-        vlm, proc = backbone.load_vlm(name, image_size or None, extra_corpus=tuple(corpus)) if name in \
-            backbone.TINY_GEOMETRIES else \
-            backbone.load_vlm(name, image_size or None)
+        vlm, proc = backbone.load_vlm(name, image_size or None, extra_corpus=tuple(corpus), pretrained=pretrained) \
+            if name in backbone.TINY_GEOMETRIES or not pretrained else backbone.load_vlm(name, image_size or None)
         proc.image_processor.do_image_splitting = False  # one image at the model's size (SmolVLA feeds it so)
         return vlm, proc
-    except OSError as e:
+    except (OSError, ValueError) as e:
         raise SystemExit(f"--vlm {name}: not a SmolVLM folder or reachable hub id ({str(e).splitlines()[0][:200]})")
 
 
@@ -400,7 +404,8 @@ def labels_on_all_ranks(cfg: CSDConfig, ds, device, rank: int, world: int) -> tu
 def build_student(cfg: CSDConfig, ds, device, resume: bool):
     """-> vlm, processor, trainable params, AdamW (state restored on --resume), start step."""
     out = Path(cfg.out)
-    vlm, processor = load_student(str(out) if resume else cfg.vlm, cfg.image_size, cfg.seed, tiny_corpus(ds))
+    vlm, processor = load_student(str(out) if resume else cfg.vlm, cfg.image_size, cfg.seed, tiny_corpus(ds),
+                                  cfg.pretrained or resume)
     vlm.to(device).train()
     n_train, n_frozen = set_trainable(vlm, cfg.freeze_vision)
     if cfg.freeze_vision:

@@ -341,7 +341,7 @@ class XSVLA(nn.Module):
     def tokenize(self, instructions: list[str]):
         """-> lang_tokens (B, L) long, lang_mask (B, L) bool (right-padded to the longest, at most max_lang_len)."""
         if self.processor is None:
-            raise ValueError("XSVLA.tokenize: no processor (the VLM was built with pretrained=False)")
+            raise ValueError("XSVLA.tokenize: no processor (a checkpoint saved without its processor files)")
         texts = [s.strip() + "\n" for s in instructions]  # newline-terminated, as SmolVLA does
         out = self.processor.tokenizer(texts, padding="longest", truncation=True, max_length=self.cfg.max_lang_len,
                                        return_tensors="pt")

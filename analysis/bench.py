@@ -1,17 +1,27 @@
-"""Speed and memory of the XS-VLA policy: parameters, one action chunk, one train step.
+"""Speed and memory of the XS-VLA policy: parameters, one action chunk, one train step, the largest batch that fits.
 
 chunk_latency_s: one chunk at batch 1 -- prefix encoded once plus all `num_steps` Euler steps of the expert -- in
 fp32, under bf16 autocast, and with the weights cast to bf16 once ("bf16_weights", the deployment form; the
-action head stays fp32 in both bf16 modes). train_step_s: forward + backward + AdamW step at `--batch 8`, both
-precisions, and in fp32 with `--flow_samples` (tau, eps) draws per encoded prefix; train_throughput turns each
-into frames (prefixes) and flow-matching draws per second. `--csd tiny64w` adds csd_train_step_s: stage 1's student
-step (csd.py's batch of 16 images, its two prompts and a label), both precisions. matmul_tflops and load_avg_1min say how busy the machine was while timing.
-Random weights (`pretrained=False`), so `--preset paper` needs no download. The last line printed is one JSON
-object.
+action head stays fp32 in both bf16 modes); inference_peak_mb the peak memory of each (the paper: about 1,600 MB
+of GPU memory at inference). train_step_s: forward + backward + AdamW step at `--batch 8`, both precisions, and in
+fp32 with `--flow_samples` (tau, eps) draws per encoded prefix; train_throughput turns each into frames (prefixes)
+and flow-matching draws per second. train_memory (`--memory`): the train step in the training scripts' precision
+(runtime.use_bf16) at batch 1 and at the largest batch that fits, each with its peak memory. On CUDA the largest
+batch is searched (doubling until out of memory, then bisection) and timed; on a CPU, where running out of memory
+kills the process, it is estimated from batches 1 and 2 (peak linear in the batch) against MemAvailable and not
+run. Peak memory: CUDA torch.cuda.max_memory_allocated (tensors; "reserved" adds the caching allocator's slack,
+neither counts the CUDA context); CPU the process's peak resident set (VmHWM, reset through /proc/self/clear_refs
+before each measurement: weights, optimiser state, activations and the Python process itself).
+`--csd tiny64w` adds csd_train_step_s: stage 1's student step (csd.py's batch of 16 images, its two prompts and a
+label), both precisions. matmul_tflops and load_avg_1min say how busy the machine was while timing.
+Random weights (`pretrained=False`), so `--preset paper` needs no download (the paper geometry tokenises with the
+hub's processor where it is cached, else with the announced stand-in: backbone.build_standin_tokenizer). The last
+line printed is one JSON object.
 
 Run: python -m analysis.bench --preset tiny      python -m analysis.bench --preset paper --repeats 3
      python -m analysis.bench --preset tiny --csd tiny64w
 """
+import gc
 import json
 import os
 import platform
@@ -42,6 +52,8 @@ class BenchConfig:
     flow_samples: int = 4     # and the fp32 train step with this many (tau, eps) draws per prefix (lfm.py --flow_samples)
     csd: str = ""             # also time a CSD student step for this tiny geometry (csd.py's batch; e.g. tiny64w)
     csd_batch: int = 16       # that step's batch (the tiny CSD presets' 16)
+    memory: bool = True       # also the train step at batch 1 and the largest batch that fits, with peak memory
+    max_batch: int = 1024     # CUDA: stop the largest-batch search here
     seed: int = 0             # weights, inputs
 
 
@@ -51,10 +63,7 @@ def parse_args(argv=None) -> BenchConfig:
 
 def make_batch(policy, B: int, device):
     cfg = policy.cfg
-    if policy.processor is not None:
-        tokens, mask = policy.tokenize(["pick up the red cube left of the plate and place it in the bowl"] * B)
-    else:  # paper geometry with random weights has no tokenizer: random ids of a typical instruction length
-        tokens, mask = torch.randint(10, 1000, (B, 16)), torch.ones(B, 16, dtype=torch.bool)
+    tokens, mask = policy.tokenize(["pick up the black bowl between the plate and the ramekin and place it on the plate"] * B)
     batch = dict(images=torch.rand(B, cfg.num_cameras, 3, cfg.image_size, cfg.image_size), lang_tokens=tokens,
                  lang_mask=mask, state=torch.randn(B, cfg.state_dim),
                  actions=torch.randn(B, cfg.chunk_size, cfg.action_dim),
@@ -127,6 +136,136 @@ def csd_step_s(name: str, batch: int, repeats: int, device) -> tuple[dict, int]:
     return out, b["labels"].shape[1]
 
 
+def reset_peak(device):
+    """Start a peak-memory measurement (see peak_mb)."""
+    gc.collect()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+        torch.cuda.empty_cache()
+        torch.cuda.reset_peak_memory_stats(device)
+    elif CLEAR_REFS.is_file():
+        CLEAR_REFS.write_text("5")  # resets VmHWM to the current resident set (Linux >= 4.0)
+
+
+CLEAR_REFS = Path("/proc/self/clear_refs")
+
+
+def peak_mb(device) -> float:
+    """Peak since reset_peak, MiB: CUDA max_memory_allocated; CPU VmHWM (ru_maxrss, the lifetime peak, without /proc)."""
+    if device.type == "cuda":
+        return round(torch.cuda.max_memory_allocated(device) / 2 ** 20, 1)
+    status = Path("/proc/self/status")
+    found = re.search(r"^VmHWM:\s+(\d+) kB", status.read_text(), re.M) if status.is_file() else None
+    kb = int(found.group(1)) if found else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return round(kb / 1024, 1)
+
+
+def memory_note(device) -> str:
+    if device.type == "cuda":
+        return "torch.cuda.max_memory_allocated (tensors; not the CUDA context)"
+    return "peak resident set of the process (VmHWM, reset via /proc/self/clear_refs)" if CLEAR_REFS.is_file() \
+        else "ru_maxrss (lifetime peak of the process)"
+
+
+def available_mb() -> float:
+    """MemAvailable (Linux), MiB: what the kernel can hand out without swapping."""
+    found = re.search(r"^MemAvailable:\s+(\d+) kB", Path("/proc/meminfo").read_text(), re.M)
+    return int(found.group(1)) / 1024 if found else float("nan")
+
+
+def train_step_at(policy, B: int, precision: str, repeats: int, device) -> dict:
+    """{"batch", "step_s", "peak_mb"}: a fresh AdamW (its state counted in the peak), one warm-up step, the median
+    of `repeats` timed steps (repeats 0: the one step, untimed); raises torch.cuda.OutOfMemoryError when B does not
+    fit."""
+    policy.train()
+    batch = make_batch(policy, B, device)
+    opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-5)
+
+    def step():
+        with autocast(precision, device):
+            loss, _ = policy(batch, kl_weight=1e-3)
+        loss.backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+    reset_peak(device)
+    try:
+        step_s = round(timed(step, repeats, device), 4) if repeats else step()
+        return {"batch": B, "step_s": step_s, "peak_mb": peak_mb(device)}
+    finally:
+        opt.zero_grad(set_to_none=True)
+        del opt, batch
+        gc.collect()
+
+
+def saved_activations_mb(policy, B: int, precision: str, device) -> float:
+    """MiB of the distinct tensors autograd keeps for the backward of one forward at batch B (weights included):
+    the memory that grows with the batch, without the allocator's noise that a resident-set difference carries."""
+    policy.train()
+    batch, seen = make_batch(policy, B, device), {}
+
+    def pack(t):
+        seen[t.untyped_storage().data_ptr()] = t.untyped_storage().nbytes()
+        return t
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t), autocast(precision, device):
+        policy(batch, kl_weight=1e-3)
+    return sum(seen.values()) / 2 ** 20
+
+
+def fits(policy, B: int, precision: str, device) -> bool:
+    """CUDA: whether one train step at batch B runs without running out of memory."""
+    try:
+        train_step_at(policy, B, precision, 0, device)
+        return True
+    except torch.cuda.OutOfMemoryError:
+        return False
+    finally:
+        torch.cuda.empty_cache()
+
+
+def largest_batch(fits, max_batch: int) -> tuple[int, bool]:
+    """The largest B <= max_batch with fits(B), given fits(1) and that fitting is monotone: doubling, then bisection
+    between the last fit and the first miss. -> (B, whether max_batch itself fit)."""
+    ok, bad = 1, None
+    while bad is None and ok < max_batch:
+        nxt = min(2 * ok, max_batch)
+        ok, bad = (nxt, None) if fits(nxt) else (ok, nxt)
+    while bad is not None and bad - ok > 1:
+        mid = (ok + bad) // 2
+        ok, bad = (mid, bad) if fits(mid) else (ok, mid)
+    return ok, bad is None
+
+
+def train_memory(policy, bc: BenchConfig, device) -> dict:
+    """The train step at batch 1 and at the largest batch that fits, with peak memory (see the module docstring)."""
+    bf16 = runtime.use_bf16("auto", device, bc.preset == "paper")
+    precision = "bf16" if bf16 else "fp32"
+    out = {"precision": precision, "measure": memory_note(device)}
+    out["batch_1"] = train_step_at(policy, 1, precision, bc.repeats, device)
+    print(f"train step {precision} batch 1: {out['batch_1']['step_s']:.4f} s, peak {out['batch_1']['peak_mb']:.0f} MiB")
+    if device.type == "cuda":
+        B, capped = largest_batch(lambda b: fits(policy, b, precision, device), bc.max_batch)
+        out["largest"] = {**train_step_at(policy, B, precision, bc.repeats, device), "how": "measured",
+                          "capped_at_max_batch": capped}
+        out["total_mb"] = round(torch.cuda.get_device_properties(device).total_memory / 2 ** 20, 1)
+    else:
+        two = train_step_at(policy, 2, precision, max(1, bc.repeats // 2), device)
+        out["batch_2"] = two
+        saved = saved_activations_mb(policy, 2, precision, device) - saved_activations_mb(policy, 1, precision, device)
+        per_sample = max(two["peak_mb"] - out["batch_1"]["peak_mb"], saved, 1.0)
+        reset_peak(device)
+        budget = peak_mb(device) + 0.9 * available_mb()  # what is resident now plus 90 % of what is free
+        B = max(1, 1 + int((budget - out["batch_1"]["peak_mb"]) // per_sample))
+        out["largest"] = {"batch": B, "peak_mb_estimated": round(out["batch_1"]["peak_mb"] + (B - 1) * per_sample, 1),
+                          "mb_per_sample": round(per_sample, 1),
+                          "how": "estimated, not run: peak linear in the batch (MiB a sample: the larger of the peak "
+                                 "difference of batches 1 and 2 and of their saved activations) against 90 % of "
+                                 "MemAvailable"}
+    big = out["largest"]
+    print(f"train step {precision} largest batch {big['batch']} ({big['how']}): peak "
+          f"{big.get('peak_mb', big.get('peak_mb_estimated')):.0f} MiB" + (f", {big['step_s']:.4f} s" if "step_s" in big else ""))
+    return out
+
+
 def autocast(precision: str, device):
     return torch.autocast(device.type, dtype=torch.bfloat16) if precision == "bf16" else nullcontext()
 
@@ -147,18 +286,22 @@ def main():
     one = make_batch(policy, 1, device)
     noise = torch.randn(1, policy.cfg.chunk_size, policy.cfg.action_dim, device=device)
     policy.eval()
-    latency = {}
+    latency, inference_peak = {}, {}
     for precision in ("fp32", "bf16"):
         def chunk():
             with autocast(precision, device):
                 return policy.sample_actions(one, eps=noise)
+        reset_peak(device)
         latency[precision] = round(timed(chunk, bc.repeats, device), 4)
-        print(f"chunk latency {precision}: {latency[precision]:.4f} s ({policy.cfg.num_steps} Euler steps)")
-    train, throughput = {}, {}
+        inference_peak[precision] = peak_mb(device)
+        print(f"chunk latency {precision}: {latency[precision]:.4f} s ({policy.cfg.num_steps} Euler steps), "
+              f"peak {inference_peak[precision]:.0f} MiB")
+    train, throughput, train_peak = {}, {}, None
     if bc.train:
         policy.train()
         batch = make_batch(policy, bc.batch, device)
         opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-5)
+        reset_peak(device)
         for precision, k in (("fp32", 1), ("bf16", 1), ("fp32", bc.flow_samples)):
             def step():
                 with autocast(precision, device):
@@ -173,26 +316,34 @@ def main():
                                "flow_draws_per_s": round(bc.batch * k / train[key], 1)}
             print(f"train step {key} (batch {bc.batch}): {train[key]:.4f} s; {throughput[key]['frames_per_s']} "
                   f"frames/s, {throughput[key]['flow_draws_per_s']} flow draws/s")
+        train_peak = peak_mb(device)
+        del opt, batch
+    memory = train_memory(policy, bc, device) if bc.memory else {}
     # bf16 weights: the deployment form on a bf16-capable CPU/GPU -- the autocast above re-casts every weight at
     # every call; here they are cast once (the action head stays fp32, as in training). Measured last because it
     # changes the model in place.
     policy.eval().to(torch.bfloat16)
     policy.action_out.float()
+    reset_peak(device)
     with torch.inference_mode():
         latency["bf16_weights"] = round(timed(lambda: chunk_bf16(policy, one, noise, device), bc.repeats, device), 4)
-    print(f"chunk latency bf16 weights: {latency['bf16_weights']:.4f} s")
+    inference_peak["bf16_weights"] = peak_mb(device)
+    print(f"chunk latency bf16 weights: {latency['bf16_weights']:.4f} s, peak {inference_peak['bf16_weights']:.0f} MiB "
+          f"(paper: about 1,600 MB of GPU memory at inference)")
     extra = {}
     if bc.csd:
         step_s, seq = csd_step_s(bc.csd, bc.csd_batch, bc.repeats, device)
         extra = {"csd_train_step_s": step_s, "csd_student": bc.csd, "csd_batch": bc.csd_batch, "csd_seq_len": seq}
     calibration = matmul_tflops(device)
     print(f"matmul TFLOP/s: {calibration}")
-    peak = (torch.cuda.max_memory_allocated(device) / 2 ** 20 if device.type == "cuda"
-            else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    peaks = [*inference_peak.values(), train_peak, *(v.get("peak_mb") for v in memory.values() if isinstance(v, dict))]
+    peak = max(p for p in peaks if p is not None)  # the run's peak: the largest of the measured ones
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
     print(json.dumps({"preset": bc.preset, "params_total": n_total, "params_trainable": n_train,
-                      "chunk_latency_s": latency, "train_step_s": train, "train_throughput": throughput,
-                      "batch": bc.batch,
+                      "chunk_latency_s": latency, "inference_peak_mb": inference_peak, "paper_inference_mb": 1600,
+                      "train_step_s": train, "train_throughput": throughput, "batch": bc.batch, "train_peak_mb": train_peak,
+                      "train_memory": memory,
+                      "memory_measure": memory_note(device),
                       "peak_memory_mb": round(peak, 1), "device": name, "threads": torch.get_num_threads(),
                       "num_steps": policy.cfg.num_steps, "chunk_size": policy.cfg.chunk_size,
                       **extra, "matmul_tflops": calibration, "load_avg_1min": round(os.getloadavg()[0], 2)}))

@@ -246,9 +246,9 @@ def test_check_stats_ignores_count_and_refuses_wrong_dims():
         M.check_stats({"action": {"std": [1.0] * 3}}, cfg)
 
 
-def test_paper_preset_builds_from_config_without_download():
-    vlm, processor = backbone.load_vlm(backbone.PAPER_VLM, pretrained=False)
-    assert processor is None
+def test_paper_preset_builds_from_config_without_download(capsys):
+    vlm, processor = backbone.load_vlm(backbone.PAPER_VLM, pretrained=False)  # offline here: the stand-in, announced
+    assert backbone.is_standin(processor) and "stand-in tokenizer (built" in capsys.readouterr().out
     assert round(sum(q.numel() for q in vlm.parameters()) / 1e6, 1) == 256.5
     p = M.XSVLA(M.XSVLAConfig.preset("paper", pretrained=False), vlm)
     assert len(p.vlm.text_model.layers) == 16 and len(p.expert) == 16

@@ -8,6 +8,7 @@ are MP4 videos (decoded with PyAV at from_timestamp + timestamp, as lerobot does
 episode, meta/episodes.jsonl, meta/tasks.jsonl) and hub ids. The feature keys are LIBERO's.
 
     python -m xsvla.lerobot inspect demos/tabletop      # also a hub id, e.g. HuggingFaceVLA/libero
+    python -m xsvla.lerobot standin demos/libero_standin  # the LIBERO schema with made-up content (offline checks)
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 LIBERO_IMAGE_KEYS = ("observation.images.image", "observation.images.image2")  # agentview, wrist
+LIBERO_IMAGE_SIZE, LIBERO_FPS = 256, 10  # the LeRobot LIBERO dataset's frames (256 x 256 x 3 PNG) and rate
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 TARGET_CENTER_KEY = "annotation.target_center"  # (x, y) in [0, 1000] of the current sub-task's target
@@ -147,6 +149,59 @@ def _write_tasks_parquet(path: Path, tasks: list[str]):
                    "creator": {"library": "pyarrow", "version": pa.__version__}, "pandas_version": "2.2.3"}
     table = pa.table({"task_index": pa.array(range(len(tasks)), pa.int64()), "task": pa.array(tasks, pa.string())})
     pq.write_table(table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()}), path)
+
+
+# ----------------------------------------------------------------------------- the LIBERO schema, locally
+LIBERO_STANDIN_TASKS = (  # LIBERO-Spatial tasks 0-3, as LIBERO spells them (task.language)
+    "pick up the black bowl between the plate and the ramekin and place it on the plate",
+    "pick up the black bowl next to the ramekin and place it on the plate",
+    "pick up the black bowl from table center and place it on the plate",
+    "pick up the black bowl on the cookie box and place it on the plate")
+
+
+def libero_features(size: int = LIBERO_IMAGE_SIZE) -> dict:
+    """info.json features of the LeRobot LIBERO dataset (HuggingFaceVLA/libero, v3.0): two PNG cameras (H, W, 3),
+    the 8-D state (eef position, axis-angle, two gripper joints), the 7-D action (OSC delta pose, gripper
+    -1 open / +1 close) and the index columns. The names follow sim/libero_env.py's mapping; readers check keys,
+    dtypes and shapes, not names."""
+    img = {"dtype": "image", "shape": [size, size, 3], "names": ["height", "width", "channel"]}
+    return {LIBERO_IMAGE_KEYS[0]: dict(img), LIBERO_IMAGE_KEYS[1]: dict(img),
+            STATE_KEY: {"dtype": "float32", "shape": [8], "names": ["x", "y", "z", "axis_angle_x", "axis_angle_y",
+                                                                  "axis_angle_z", "gripper_l", "gripper_r"]},
+            ACTION_KEY: {"dtype": "float32", "shape": [7], "names": ["x", "y", "z", "roll", "pitch", "yaw", "gripper"]},
+            **{k: {"dtype": "float32" if k == "timestamp" else "int64", "shape": [1], "names": None} for k in INDEX_KEYS}}
+
+
+def write_libero_standin(root: str | Path, episodes: int = 5, frames: int = 60, size: int = LIBERO_IMAGE_SIZE,
+                         seed: int = 0) -> Path:
+    """A LeRobot v3.0 dataset in the LeRobot LIBERO dataset's schema (libero_features) with made-up content, for
+    running the paper-scale scripts offline: a grey table with a red square (the "target") drifting across it, a
+    smooth random state and action, LIBERO-Spatial instructions. It adds the two annotation columns of the recorded
+    tabletop datasets (the square's center in [0, 1000], always visible) so that csd.py's oracle teacher can label
+    it; the real dataset has none (its stage 1 takes `--teacher Qwen/Qwen3-VL-4B-Instruct`)."""
+    rng = np.random.default_rng(seed)
+    features = {**libero_features(size), TARGET_CENTER_KEY: {"dtype": "float32", "shape": [2], "names": ["x", "y"]},
+                TARGET_VISIBLE_KEY: {"dtype": "bool", "shape": [1], "names": None}}
+    writer = DatasetWriter(root, features, fps=LIBERO_FPS, robot_type="panda")
+    half = max(size // 16, 2)
+    for ep in range(episodes):
+        start, end = rng.uniform(half, size - half, (2, 2))  # (x, y) of the square at the first and last frame
+        xy = start + np.linspace(0, 1, frames)[:, None] * (end - start)  # (T, 2) px
+        cams = np.full((2, frames, size, size, 3), 150, np.uint8)
+        for t, (x, y) in enumerate(xy.astype(int)):
+            cams[0, t, y - half:y + half, x - half:x + half] = (200, 30, 30)
+            cams[1, t, size // 2:, :] = (90, 90, 90) if t % 2 else (100, 100, 100)  # the wrist view: a gripper band
+        walk = lambda dim: np.cumsum(rng.normal(0, 0.02, (frames, dim)), 0).astype(np.float32)
+        action = np.clip(walk(7), -1, 1)
+        action[:, 6] = np.where(np.arange(frames) < frames // 2, -1.0, 1.0)  # open, then close
+        writer.add_episode({LIBERO_IMAGE_KEYS[0]: cams[0], LIBERO_IMAGE_KEYS[1]: cams[1], STATE_KEY: walk(8),
+                            ACTION_KEY: action, TARGET_CENTER_KEY: (xy * 1000 / size).astype(np.float32),
+                            TARGET_VISIBLE_KEY: np.ones(frames, bool)}, LIBERO_STANDIN_TASKS[ep % len(LIBERO_STANDIN_TASKS)])
+    out = writer.close()
+    info = json.loads((out / "meta/info.json").read_text())
+    info["stand_in"] = "made-up content in the LeRobot LIBERO dataset's schema (xsvla/lerobot.py write_libero_standin)"
+    (out / "meta/info.json").write_text(json.dumps(info, indent=4))
+    return out
 
 
 # ----------------------------------------------------------------------------- reader
@@ -406,7 +461,17 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
     sub.add_parser("inspect", help="print a dataset's summary").add_argument("dataset")
+    standin = sub.add_parser("standin", help="write a dataset in the LeRobot LIBERO schema with made-up content")
+    standin.add_argument("out")
+    standin.add_argument("--episodes", type=int, default=5)
+    standin.add_argument("--frames", type=int, default=60)
     args = parser.parse_args(argv)
+    if args.cmd == "standin":
+        if Path(args.out).exists():
+            raise SystemExit(f"xsvla/lerobot.py: {args.out} exists; remove it or pick another folder")
+        print(f"{write_libero_standin(args.out, args.episodes, args.frames)}: {args.episodes} episodes x {args.frames} "
+              f"frames in the LeRobot LIBERO schema (stand-in content)")
+        return
     try:
         ds = LeRobotDataset(args.dataset)
         styles = sorted({str(e.get("operator_style")) for e in ds.episodes if "operator_style" in e})
