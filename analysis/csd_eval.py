@@ -178,7 +178,7 @@ def confusion_png(conf: dict, path: Path, title: str):
 
 
 FROM_CHECKPOINT = ("vlm", "dataset", "image_key", "teacher", "teacher_noise", "labels", "min_confidence",
-                   "max_episodes", "holdout_frac", "image_only", "image_size", "seed")
+                   "max_episodes", "holdout_frac", "image_only", "image_size", "seed", "pretrained")
 
 
 def score_checkpoint(cfg: DiagnosticsConfig, given: dict | None = None) -> dict:
@@ -196,7 +196,8 @@ def score_checkpoint(cfg: DiagnosticsConfig, given: dict | None = None) -> dict:
     folder = Path(cfg.eval_out)
     manifests = load_manifests(ds, held, cfg, folder)
     base = cfg.compare or cfg.vlm
-    models = {"model": load_student(str(ckpt), 0, cfg.seed), "untrained": load_student(base, cfg.image_size, cfg.seed, tiny_corpus(ds))}
+    untrained = load_student(base, cfg.image_size, cfg.seed, tiny_corpus(ds), cfg.pretrained or bool(cfg.compare))
+    models = {"model": load_student(str(ckpt), 0, cfg.seed), "untrained": untrained}
     res = {"checkpoint": str(ckpt), "untrained_model": base, "compare": bool(cfg.compare), "dataset": str(ds.root),
            "layouts": record.recorded_layouts(ds.info), "teacher": cfg.teacher, "eval_prompt": cfg.eval_prompt,
            "manifests": {}}

@@ -3,6 +3,7 @@ dataset in the LeRobot LIBERO schema, its one-line errors, bench.py's memory hel
 csd.py -> lfm.py -> sim_eval.py at the paper preset with random weights, as the README runs it."""
 import json
 import os
+import shlex
 import subprocess
 import sys
 import time
@@ -69,7 +70,7 @@ def test_a_real_processor_is_used_before_the_stand_in(tmp_path, monkeypatch, cap
     monkeypatch.setattr(huggingface_hub, "snapshot_download", offline)
     standin = backbone.random_vlm_processor(backbone.PAPER_VLM, paper)
     lines = [l for l in capsys.readouterr().out.splitlines() if "stand-in" in l]
-    assert backbone.is_standin(standin) and len(lines) == 1 and "no network" in lines[0]
+    assert backbone.is_standin(standin) and len(lines) == 1 and "not reachable: OSError" in lines[0]
     standin.save_pretrained(tmp_path / "standin")
     assert backbone.is_standin(backbone.load_processor(tmp_path / "standin"))  # loading one says so again
     assert "stand-in tokenizer (loaded from" in capsys.readouterr().out
@@ -117,30 +118,34 @@ def test_bench_largest_batch_search_and_cpu_peak():
     assert bench.peak_mb(cpu) < base + 100  # the reset forgets the freed block
 
 
+def readme_offline_chain() -> list[list[str]]:
+    """The command lines of the README's offline block ("Before renting a GPU"), comments cut, bench.py's left out."""
+    text = (ROOT / "README.md").read_text().split("**Before renting a GPU**")[1]
+    block = text.split("```bash\n")[1].split("```")[0]
+    lines = [shlex.split(line.split("#")[0]) for line in block.splitlines() if line.startswith("python ")]
+    return [argv[1:] for argv in lines if "analysis.bench" not in argv]
+
+
 @pytest.mark.slow
 def test_paper_chain_offline(tmp_path):
     """The README's offline chain, command for command, at the paper preset with random weights and the stand-in
     tokenizer: stage 1 (4 steps), stage 2 from it (4 steps), one closed-loop episode on LIBERO and on the tabletop."""
-    env = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}
-    ds = "demos/libero_standin"
-    steps = [["-m", "xsvla.lerobot", "standin", ds],
-             ["csd.py", "--preset", "paper", "--pretrained", "false", "--smoke", "--dataset", ds],
-             ["lfm.py", "--preset", "paper", "--pretrained", "false", "--init", "csd.ckpt", "--smoke", "--dataset", ds],
-             ["sim_eval.py", "--ckpt", "lfm.ckpt", "--suite", "tabletop_spatial", "--tasks", "0", "--episodes_per_task", "1"]]
+    steps = readme_offline_chain()
+    assert [a[0] for a in steps] == ["-m", "csd.py", "lfm.py", "sim_eval.py"] and "--pretrained" in steps[1]
+    steps.append([*steps[-1][:4], "tabletop_spatial", *steps[-1][5:]])  # "and tabletop_spatial"
     try:
         import libero  # noqa: F401 (requirements-libero.txt)
-        steps.append(["sim_eval.py", "--ckpt", "lfm.ckpt", "--suite", "libero_spatial", "--tasks", "0",
-                      "--episodes_per_task", "1"])
     except ImportError:
-        pass
+        steps.pop(-2)
+    env = {**os.environ, "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1", "PYTHONPATH": str(ROOT)}
     out = {}
     for argv in steps:
         script = argv if argv[0] == "-m" else [str(ROOT / argv[0]), *argv[1:]]
         t0 = time.time()
-        r = subprocess.run([sys.executable, *script], cwd=tmp_path, env={**env, "PYTHONPATH": str(ROOT)},
-                           capture_output=True, text=True, timeout=1800)
+        r = subprocess.run([sys.executable, *script], cwd=tmp_path, env=env, capture_output=True, text=True,
+                           timeout=1800)
         assert r.returncode == 0, f"{argv}: {r.stdout[-2000:]}\n{r.stderr[-3000:]}"
-        out[argv[0] if argv[0] != "-m" else "data"] = r.stdout + r.stderr
+        out[argv[0]] = out.get(argv[0], "") + r.stdout + r.stderr
         print(f"{' '.join(argv)}: {time.time() - t0:.0f} s")
     assert "stand-in tokenizer (built" in out["csd.py"] and "stand-in tokenizer (loaded" in out["lfm.py"]
     assert "stand-in tokenizer (loaded" in out["sim_eval.py"]
@@ -149,7 +154,7 @@ def test_paper_chain_offline(tmp_path):
     assert meta["vlm_config"]["text_config"]["vocab_size"] == 49280
     stats = json.loads((tmp_path / "lfm.ckpt/stats.json").read_text())
     assert len(stats["observation.state"]["mean"]) == 8 and len(stats["action"]["std"]) == 7
-    results = sorted((tmp_path / "runs/sim_eval").glob("*.json"))
+    results = sorted((tmp_path / "runs/sim_eval").glob("*_model.json"))
     assert len(results) == len(steps) - 3
     for path in results:
         assert sum(s["episodes"] for s in json.loads(path.read_text())["suites"].values()) == 1

@@ -193,7 +193,7 @@ def random_vlm_processor(name_or_path: str, config: SmolVLMConfig, extra_corpus=
     try:
         return load_processor(name_or_path)
     except Exception as e:  # offline or unreachable hub: the stand-in, with the reason on its one line
-        why = f"no processor for {name_or_path} ({type(e).__name__}: {str(e).splitlines()[0][:80] if str(e) else ''})"
+        why = f"{name_or_path} not reachable: {type(e).__name__}"
     tokenizer = build_standin_tokenizer(extra_corpus)
     announce_standin("built", why)
     return build_processor(tokenizer, config.vision_config.image_size, image_seq_len(config))
