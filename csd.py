@@ -338,8 +338,10 @@ def load_student(name: str, image_size: int, seed: int, corpus=(), pretrained: b
             if name in backbone.TINY_GEOMETRIES or not pretrained else backbone.load_vlm(name, image_size or None)
         proc.image_processor.do_image_splitting = False  # one image at the model's size (SmolVLA feeds it so)
         return vlm, proc
-    except (OSError, ValueError) as e:
+    except OSError as e:
         raise SystemExit(f"--vlm {name}: not a SmolVLM folder or reachable hub id ({str(e).splitlines()[0][:200]})")
+    except ValueError as e:  # pretrained=False on a name it cannot build, a processor that does not fit the model
+        raise SystemExit(f"--vlm {name}: {e}") from None
 
 
 def tiny_corpus(ds) -> list[str]:

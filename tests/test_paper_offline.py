@@ -16,6 +16,7 @@ import torch
 import csd
 import data
 import lfm
+import model
 from analysis import bench
 from xsvla import backbone, lerobot
 
@@ -63,7 +64,9 @@ def test_a_real_processor_is_used_before_the_stand_in(tmp_path, monkeypatch, cap
     assert not backbone.is_standin(hub) and len(hub.tokenizer) == backbone.TINY_VOCAB
     assert "stand-in" not in capsys.readouterr().out
     with pytest.raises(ValueError, match="does not fit the model"):  # the paper preset takes it (and refuses it)
-        backbone.load_vlm(backbone.PAPER_VLM, pretrained=False)
+        model.XSVLA(model.XSVLAConfig.preset("paper", pretrained=False))
+    with pytest.raises(SystemExit, match="does not fit the model"):  # and so does csd.py's paper student
+        csd.load_student(backbone.PAPER_VLM, 0, 0, pretrained=False)
 
     def offline(repo, **kw):
         raise OSError("no network")
@@ -141,12 +144,15 @@ def test_paper_chain_offline(tmp_path):
     out = {}
     for argv in steps:
         script = argv if argv[0] == "-m" else [str(ROOT / argv[0]), *argv[1:]]
-        t0 = time.time()
-        r = subprocess.run([sys.executable, *script], cwd=tmp_path, env=env, capture_output=True, text=True,
-                           timeout=1800)
-        assert r.returncode == 0, f"{argv}: {r.stdout[-2000:]}\n{r.stderr[-3000:]}"
-        out[argv[0]] = out.get(argv[0], "") + r.stdout + r.stderr
-        print(f"{' '.join(argv)}: {time.time() - t0:.0f} s")
+        t0, log = time.time(), tmp_path / "step.log"
+        with open(log, "w") as fh:  # wait4: the step's own peak resident set (its waited-for workers included)
+            proc = subprocess.Popen([sys.executable, *script], cwd=tmp_path, env=env, stdout=fh, stderr=subprocess.STDOUT)
+            _, status, usage = os.wait4(proc.pid, 0)
+            proc.returncode = os.waitstatus_to_exitcode(status)
+        text = log.read_text()
+        assert proc.returncode == 0, f"{argv}: {text[-4000:]}"
+        out[argv[0]] = out.get(argv[0], "") + text
+        print(f"{' '.join(argv)}: {time.time() - t0:.0f} s, peak RSS {usage.ru_maxrss / 1024:.0f} MiB")
     assert "stand-in tokenizer (built" in out["csd.py"] and "stand-in tokenizer (loaded" in out["lfm.py"]
     assert "stand-in tokenizer (loaded" in out["sim_eval.py"]
     meta = json.loads((tmp_path / "lfm.ckpt/config.json").read_text())

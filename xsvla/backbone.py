@@ -75,7 +75,8 @@ SMOLVLM2_SPECIAL_IDS = {  # the hub tokenizer's special tokens at their ids (Smo
     "<|endoftext|>": 0, "<|im_start|>": 1, "<|im_end|>": 2,  # added_tokens.json; pad = <|im_end|>, config pad 2)
     "<global-img>": 49152, **{f"<row_{r}_col_{c}>": 49152 + 6 * (r - 1) + c for r in range(1, 7) for c in range(1, 7)},
     "<fake_token_around_image>": 49189, "<image>": 49190,
-    **{f"<|reserved_special_token_{i}|>": 49191 + i for i in range(88)}, "<end_of_utterance>": 49279}
+    **{f"<|reserved_special_token_{i}|>": 49191 + i for i in range(88)},  # ids 49191-49278 reserved (names: ours)
+    "<end_of_utterance>": 49279}
 STANDIN_FILLER = "<stand_in_{}>"  # the stand-in's unused ids up to SMOLVLM2_BASE_VOCAB; also how one is recognised
 STANDIN_BPE_VOCAB = 4096  # merges learnt here: about one token per word of the prompts, as SmolLM2's BPE has
 
