@@ -3,7 +3,8 @@
 chunk_latency_s: one chunk at batch 1 -- prefix encoded once plus all `num_steps` Euler steps of the expert -- in
 fp32, under bf16 autocast, and with the weights cast to bf16 once ("bf16_weights", the deployment form; the
 action head stays fp32 in both bf16 modes); inference_peak_mb the peak memory of each (the paper: about 1,600 MB
-of GPU memory at inference). train_step_s: forward + backward + AdamW step at `--batch 8`, both precisions, and in
+of GPU memory at inference; on a CPU the bf16_weights figure, measured after the train steps, keeps the memory they
+left resident). train_step_s: forward + backward + AdamW step at `--batch 8`, both precisions, and in
 fp32 with `--flow_samples` (tau, eps) draws per encoded prefix; train_throughput turns each into frames (prefixes)
 and flow-matching draws per second. train_memory (`--memory`): the train step in the training scripts' precision
 (runtime.use_bf16) at batch 1 and at the largest batch that fits, each with its peak memory. On CUDA the largest
@@ -11,7 +12,7 @@ batch is searched (doubling until out of memory, then bisection) and timed; on a
 kills the process, it is estimated from batches 1 and 2 (peak linear in the batch) against MemAvailable and not
 run. Peak memory: CUDA torch.cuda.max_memory_allocated (tensors; "reserved" adds the caching allocator's slack,
 neither counts the CUDA context); CPU the process's peak resident set (VmHWM, reset through /proc/self/clear_refs
-before each measurement: weights, optimiser state, activations and the Python process itself).
+after glibc's malloc_trim before each measurement: weights, optimiser state, activations and the Python process).
 `--csd tiny64w` adds csd_train_step_s: stage 1's student step (csd.py's batch of 16 images, its two prompts and a
 label), both precisions. matmul_tflops and load_avg_1min say how busy the machine was while timing.
 Random weights (`pretrained=False`), so `--preset paper` needs no download (the paper geometry tokenises with the
@@ -21,6 +22,7 @@ line printed is one JSON object.
 Run: python -m analysis.bench --preset tiny      python -m analysis.bench --preset paper --repeats 3
      python -m analysis.bench --preset tiny --csd tiny64w
 """
+import ctypes
 import gc
 import json
 import os
@@ -144,10 +146,16 @@ def reset_peak(device):
         torch.cuda.empty_cache()
         torch.cuda.reset_peak_memory_stats(device)
     elif CLEAR_REFS.is_file():
+        if LIBC is not None:
+            LIBC.malloc_trim(0)  # hand freed heap back first, so the resident set is what is live
         CLEAR_REFS.write_text("5")  # resets VmHWM to the current resident set (Linux >= 4.0)
 
 
 CLEAR_REFS = Path("/proc/self/clear_refs")
+try:
+    LIBC = ctypes.CDLL("libc.so.6")  # glibc's malloc_trim
+except OSError:
+    LIBC = None
 
 
 def peak_mb(device) -> float:

@@ -24,7 +24,8 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 LIBERO_IMAGE_KEYS = ("observation.images.image", "observation.images.image2")  # agentview, wrist
-LIBERO_IMAGE_SIZE, LIBERO_FPS = 256, 10  # the LeRobot LIBERO dataset's frames (256 x 256 x 3 PNG) and rate
+LIBERO_IMAGE_SIZE = 256  # the LeRobot LIBERO dataset's PNG frames, 256 x 256 x 3 (SmolVLA's LIBERO configs declare so)
+LIBERO_FPS = 10  # the rate the LeRobot conversions of LIBERO record (read only to seek in videos)
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 TARGET_CENTER_KEY = "annotation.target_center"  # (x, y) in [0, 1000] of the current sub-task's target
