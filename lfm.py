@@ -181,6 +181,10 @@ def parse_args(argv=None, model_config=model.XSVLAConfig) -> tuple[TrainConfig, 
     """Flat flags from TrainConfig and from model_config (model.XSVLAConfig, or a study's subclass) -> (the resolved
     TrainConfig, the model flags given). The preset, budget and --smoke fill what the command line did not give,
     and say what they change; model flags default to the model preset's values."""
+    args = sys.argv[1:] if argv is None else argv
+    if model_config is model.XSVLAConfig and any(a.split("=")[0] == "--z_dropout" for a in args):
+        raise SystemExit("lfm.py: --z_dropout is a study option, not the paper's model; it trains with "
+                         "`python -m analysis.z_dropout` and the same flags")
     cfg, given = runtime.parse(TrainConfig, argv, doc=__doc__, also=model_config, also_skip=MODEL_FLAGS_SKIP)
     train = {f.name for f in fields(TrainConfig)}
     try:

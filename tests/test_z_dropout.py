@@ -5,6 +5,7 @@ import json
 import pytest
 import torch
 
+import lfm
 import model as M
 from analysis.z_dropout import ZDropoutConfig, ZDropoutXSVLA, main
 from synthetic import SMALL, make_batch, write_random_dataset
@@ -49,3 +50,9 @@ def test_trains_with_lfm_and_its_checkpoint_loads_only_through_it(tmp_path):
     assert isinstance(policy, ZDropoutXSVLA) and policy.cfg.z_dropout == 0.5
     res = main(["--smoke", "--out", str(out), "--dataset", ds, "--diagnose", "--threads", "1"])  # lfm.py's resume path
     assert res["step"] == 4 and res["flow_loss_z0"] > 0
+
+
+def test_lfm_points_a_z_dropout_flag_to_this_module():
+    with pytest.raises(SystemExit, match="analysis.z_dropout"):
+        lfm.parse_args(["--z_dropout", "0.5"])
+    assert lfm.parse_args(["--smoke"])[0].smoke  # and parses the paper's flags as before
