@@ -24,7 +24,8 @@ and no prior gap, and may still show a z = 0 gap (z = 0 is not a norm its decode
 Choices where the paper is silent (named, with their source):
 - optimiser AdamW, betas (0.9, 0.95), eps 1e-8, grad-norm clip 10, linear warmup then cosine
   decay to min_lr at the last step (SmolVLA's recipe, TrainConfig's defaults: lr 1e-4 -> 2.5e-6,
-  1,000 warmup steps, weight decay 1e-10, batch 32 per process; the tiny preset prints what it changes). lambda_FM = 1 (only the ratio
+  1,000 warmup steps, weight decay 1e-10, batch 32 per process; the tiny preset prints what it
+  changes). lambda_FM = 1 (only the ratio
   to lambda_KL matters; model flag --lambda_fm). The final lambda_KL = 3e-3 is this repo's
   choice from the z = 0 diagnostic (the paper gives only the warmup length): the smallest weight
   of a sweep whose held-out z = 0 gap stayed under 1 % (docs/EXPERIMENTS.md has the sweep).
@@ -79,8 +80,8 @@ def _kl_warmup_ratio(cfg) -> int:
 # worker beside one thread the step ran at 44 samples/s, with two threads and none at 80 (docs/MEASUREMENTS.md).
 PRESETS = {
     "paper": {},
-    "tiny": dict(steps=3000, lr=3e-4, min_lr=3e-5, warmup_steps=100, weight_decay=1e-2, kl_warmup_steps=_kl_warmup_ratio,
-                 eval_every=250, eval_batches=4, save_every=250, num_workers=0),
+    "tiny": dict(steps=3000, lr=3e-4, min_lr=3e-5, warmup_steps=100, weight_decay=1e-2,
+                 kl_warmup_steps=_kl_warmup_ratio, eval_every=250, eval_batches=4, save_every=250, num_workers=0),
 }
 # Named CPU budgets for the tiny preset: at most 1 h / 3 h on a 2-core CPU at 1.5 steps/s (batch 32;
 # docs/MEASUREMENTS.md). `default` is the preset's own.

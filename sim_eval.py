@@ -100,7 +100,7 @@ class EvalConfig:
     episodes_per_task: int = 10  # paper: 10 per task
     tasks: str = ""  # comma-separated task ids to run (default: every task of the suite)
     seed: int = 0  # episode e uses init state (seed + e) % 50 and a noise seed derived from it
-    workers: int = 0  # local worker processes, each with its own simulators and policy (0: one per core on CPU, 1 on GPU)
+    workers: int = 0  # local worker processes, each with its own simulators and policy (0: one per core; GPU: 1)
     threads: int = 0  # torch threads per process (0: 1 when workers > 1 or under torchrun, else torch's default)
     n_action_steps: int = 0  # actions executed per predicted chunk (0: the checkpoint's)
     num_steps: int = 0  # Euler steps per chunk (0: the checkpoint's)

@@ -134,8 +134,8 @@ def csd_summary_md(csd: list[tuple[Path, dict]], link) -> list[str]:
              *(score(res["manifests"][n]) if n in res["manifests"] else "-" for n in names),
              pct(res['manifests']['natural']['majority']['micro'], 1) if 'natural' in res['manifests'] else '-',
              link(path.with_suffix(".md") if path.with_suffix(".md").is_file() else path)] for path, res in csd]
-    return table(["checkpoint", "dataset", "layouts", *(f"{n}: micro / macro %" for n in names), "natural majority %", "file"],
-                 rows)
+    return table(["checkpoint", "dataset", "layouts", *(f"{n}: micro / macro %" for n in names),
+                  "natural majority %", "file"], rows)
 
 
 def csd_md(csd: list[tuple[Path, dict]], link) -> list[str]:
