@@ -77,6 +77,8 @@ def test_a_real_processor_is_used_before_the_stand_in(tmp_path, monkeypatch, cap
     standin.save_pretrained(tmp_path / "standin")
     assert backbone.is_standin(backbone.load_processor(tmp_path / "standin"))  # loading one says so again
     assert "stand-in tokenizer (loaded from" in capsys.readouterr().out
+    backbone.load_processor(tmp_path / "standin")  # the same folder again (lfm.py --init csd.ckpt does): no second line
+    assert "stand-in" not in capsys.readouterr().out
 
 
 def test_libero_schema_dataset_reads_back_and_reaches_the_tower_at_512px(libero_ds):

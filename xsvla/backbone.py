@@ -162,10 +162,13 @@ def build_processor(tokenizer, image_size: int, image_seq_len: int) -> SmolVLMPr
                             video_processor=SmolVLMVideoProcessor(), image_seq_len=image_seq_len)
 
 
+_LOADED_STANDINS: set[str] = set()  # folders whose stand-in load_processor has announced
+
+
 def load_processor(path) -> SmolVLMProcessor:
     """SmolVLMProcessor from a folder or hub id written by `save_pretrained`, without torchvision (AutoProcessor
     needs it for the video processor): tokenizer + PIL image processor + image_seq_len, reassembled. A saved
-    stand-in (build_standin_tokenizer) says so when it is loaded."""
+    stand-in (build_standin_tokenizer) says so the first time its folder is loaded in a process."""
     if not Path(path).is_dir():
         from huggingface_hub import snapshot_download
         path = snapshot_download(str(path), allow_patterns=["*.json", "*.jinja", "*.txt"])
@@ -176,7 +179,8 @@ def load_processor(path) -> SmolVLMProcessor:
     image_processor = SmolVLMImageProcessorPil.from_pretrained(path)
     processor = SmolVLMProcessor(image_processor=image_processor, tokenizer=AutoTokenizer.from_pretrained(path),
                                  video_processor=SmolVLMVideoProcessor(), image_seq_len=seq_len)
-    if is_standin(processor):
+    if is_standin(processor) and str(path) not in _LOADED_STANDINS:  # once per folder: a policy built from csd.ckpt
+        _LOADED_STANDINS.add(str(path))                               # loads its processor twice
         announce_standin(f"loaded from {path}")
     return processor
 
