@@ -179,7 +179,8 @@ def parse_config(argv=None, cls=None, doc: str = __doc__, presets=PRESETS) -> tu
     """CSDConfig (or a subclass: analysis/csd_eval.py's) from flat flags; the preset fills what was not given."""
     cfg, given = runtime.parse(cls or CSDConfig, argv, presets, doc, preset_of=auto_preset)
     if cfg.smoke:
-        cfg = dataclasses.replace(cfg, **{k: v for k, v in SMOKE.items() if k not in given})
+        say = print if int(os.environ.get("RANK", "0")) == 0 else None
+        cfg = runtime.fill_layers(cfg, {"--smoke": SMOKE}, given, say)
     return cfg, given
 
 

@@ -154,25 +154,11 @@ class TrainConfig:
         that differs from its default, for configs built in code); say(line) reports each layer's changes."""
         defaults = {f.name: f.default for f in fields(TrainConfig)}
         given = {k for k, v in dataclasses.asdict(self).items() if v != defaults[k]} if given is None else set(given)
-        cfg, rules = self, []
-        for name, layer in self.layers().items():  # values first; rules (functions) on the final values, after
-            fill = {k: v for k, v in layer.items() if k not in given and not callable(v)}
-            rules += [(name, k, v) for k, v in layer.items() if k not in given and callable(v)]
-            cfg = report(name, cfg, fill, say)
-        for name, k, rule in rules:
-            cfg = report(name, cfg, {k: rule(cfg)}, say)
+        cfg = runtime.fill_layers(self, self.layers(), given, say)
         for k in ("steps", "batch_size", "eval_every", "eval_batches", "save_every"):
             if getattr(cfg, k) < 1:
                 raise ValueError(f"--{k} {getattr(cfg, k)}: expected a positive integer")
         return cfg
-
-
-def report(layer: str, cfg: TrainConfig, fill: dict, say=None) -> TrainConfig:
-    """cfg with fill applied; say(line) names what changed and which layer changed it."""
-    changed = {k: v for k, v in fill.items() if v != getattr(cfg, k)}
-    if changed and say:
-        say(f"{layer}: " + ", ".join(f"{k} {getattr(cfg, k)} -> {v}" for k, v in changed.items()))
-    return dataclasses.replace(cfg, **fill)
 
 
 MODEL_FLAGS_SKIP = {"use_latent", "state_dim", "action_dim", "num_cameras"}  # set from --no_latent and the dataset

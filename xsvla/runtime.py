@@ -94,21 +94,41 @@ def parse(cls, argv=None, presets: dict | None = None, doc: str = "", preset_of=
     if also is not None:
         add_flags(p, also, skip={*names, *also_skip}, note="model; default: the preset's value")
     given = vars(p.parse_args(argv))
-    fill = {}
+    name = None
     if presets:
         name = preset_of(given) if preset_of else given.get("preset", getattr(cls, "preset"))
         if name not in presets:
             raise SystemExit(f"--preset {name}: expected one of {', '.join(presets)}")
-        fill = {k: v for k, v in presets[name].items() if k not in given}
-        changed = {k: v for k, v in fill.items() if v != getattr(cls, k, None)}
-        if changed and os.environ.get("RANK", "0") == "0":
-            print(f"preset {name}: " + ", ".join(f"{k} {getattr(cls, k)} -> {v}" for k, v in changed.items()))
-        fill["preset"] = name
     try:
-        return cls(**{**{k: v for k, v in given.items() if k in names}, **fill}), given
+        cfg = cls(**{k: v for k, v in given.items() if k in names})
+        if name is not None:
+            say = print if os.environ.get("RANK", "0") == "0" else None
+            cfg = dataclasses.replace(fill_layers(cfg, {f"preset {name}": presets[name]}, given, say), preset=name)
+        return cfg, given
     except ValueError as e:
         prog = Path(sys.argv[0]).name if cls.__module__ == "__main__" else cls.__module__.split(".")[-1] + ".py"
         raise SystemExit(f"{prog}: {e}") from None
+
+
+def fill_layers(cfg, layers: dict, given=(), say=None):
+    """cfg with the fields not in `given` (the flags the command line gave) filled from each layer in turn, later
+    layers winning: {layer name: {field: value}}, e.g. a preset, a named budget, --smoke. A value that is a function
+    is a rule computed from the final values, after every layer (lfm.py's KL warmup, a fraction of the steps).
+    say(line) reports each layer's changes: "preset tiny: steps 160000 -> 3000, lr 0.0001 -> 0.0003"."""
+    rules = []
+    for layer, values in layers.items():
+        cfg = _fill(layer, cfg, {k: v for k, v in values.items() if k not in given and not callable(v)}, say)
+        rules += [(layer, k, v) for k, v in values.items() if k not in given and callable(v)]
+    for layer, k, rule in rules:
+        cfg = _fill(layer, cfg, {k: rule(cfg)}, say)
+    return cfg
+
+
+def _fill(layer: str, cfg, values: dict, say=None):
+    changed = {k: v for k, v in values.items() if v != getattr(cfg, k)}
+    if changed and say:
+        say(f"{layer}: " + ", ".join(f"{k} {getattr(cfg, k)} -> {v}" for k, v in changed.items()))
+    return dataclasses.replace(cfg, **values)
 
 
 # ----------------------------------------------------------------------------- device and precision
