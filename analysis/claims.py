@@ -24,6 +24,11 @@ CLAIMS = (
     ("xsvla", "image_only", "spatial labels vs image-only pretraining", "Avg", ("xsvla", "image_only")),
     ("lfm_only", "vanilla", "LFM without CSD", "Avg", ("lfm_only", "vanilla")),
     ("xsvla", "csd_only", "LFM with CSD", "Avg", ("xsvla", "csd_only")),
+    # stage 2's peak learning rate: 1e-3 (cosine to 1e-4) against the tiny preset's 3e-4, same 3,000 steps
+    ("xsvla_lr1e-3", "xsvla", "lr 1e-3 vs 3e-4, the full method", "Avg", None),
+    ("vanilla_lr1e-3", "vanilla", "lr 1e-3 vs 3e-4, the baseline", "Avg", None),
+    ("xsvla_lr1e-3", "vanilla_lr1e-3", "the full method against the baseline, both at lr 1e-3", "Avg",
+     ("xsvla", "vanilla")),
     # the same on layouts=random, the suite's first protocol (every object anywhere on the table)
     ("csd_only_random", "vanilla_random", "CSD without LFM, layouts=random", "Avg", ("csd_only", "vanilla")),
     ("xsvla_random", "lfm_only_random", "CSD with LFM, layouts=random", "Avg", ("xsvla", "lfm_only")),
