@@ -29,6 +29,8 @@ CLAIMS = (
     ("vanilla_lr1e-3", "vanilla", "lr 1e-3 vs 3e-4, the baseline", "Avg", None),
     ("xsvla_lr1e-3", "vanilla_lr1e-3", "the full method against the baseline, both at lr 1e-3", "Avg",
      ("xsvla", "vanilla")),
+    ("csd_only_lr1e-3", "vanilla_lr1e-3", "CSD without LFM, both at lr 1e-3", "Avg", ("csd_only", "vanilla")),
+    ("xsvla_lr1e-3", "csd_only_lr1e-3", "LFM with CSD, both at lr 1e-3", "Avg", ("xsvla", "csd_only")),
     # the same on layouts=random, the suite's first protocol (every object anywhere on the table)
     ("csd_only_random", "vanilla_random", "CSD without LFM, layouts=random", "Avg", ("csd_only", "vanilla")),
     ("xsvla_random", "lfm_only_random", "CSD with LFM, layouts=random", "Avg", ("xsvla", "lfm_only")),
