@@ -31,6 +31,8 @@ CLAIMS = (
      ("xsvla", "vanilla")),
     ("csd_only_lr1e-3", "vanilla_lr1e-3", "CSD without LFM, both at lr 1e-3", "Avg", ("csd_only", "vanilla")),
     ("xsvla_lr1e-3", "csd_only_lr1e-3", "LFM with CSD, both at lr 1e-3", "Avg", ("xsvla", "csd_only")),
+    ("lfm_only_lr1e-3", "vanilla_lr1e-3", "LFM without CSD, both at lr 1e-3", "Avg", ("lfm_only", "vanilla")),
+    ("xsvla_lr1e-3", "lfm_only_lr1e-3", "CSD with LFM, both at lr 1e-3", "Avg", ("xsvla", "lfm_only")),
     # the same on layouts=random, the suite's first protocol (every object anywhere on the table)
     ("csd_only_random", "vanilla_random", "CSD without LFM, layouts=random", "Avg", ("csd_only", "vanilla")),
     ("xsvla_random", "lfm_only_random", "CSD with LFM, layouts=random", "Avg", ("xsvla", "lfm_only")),
