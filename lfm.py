@@ -76,11 +76,13 @@ def _kl_warmup_ratio(cfg) -> int:
 
 # Each preset lists only what it changes from TrainConfig's defaults (the paper's, App. A.2 / SmolVLA); a value may be
 # a function of the config resolved so far. tiny is sized for <= 45 min on a 2-core CPU (docs/MEASUREMENTS.md); its
-# kl_weight is the paper preset's. It decodes in the training process and gives every core to torch: with one loader
-# worker beside one thread the step ran at 44 samples/s, with two threads and none at 80 (docs/MEASUREMENTS.md).
+# kl_weight is the paper preset's. Its peak lr 1e-3 (cosine to 1e-4) won a three-point sweep on one suite and, on
+# the full suite, doubled the vanilla row and lifted XS-VLA from 11 % to 16.5 % against 3e-4 (docs/EXPERIMENTS.md).
+# It decodes in the training process and gives every core to torch: with one loader worker beside one thread the
+# step ran at 44 samples/s, with two threads and none at 80 (docs/MEASUREMENTS.md).
 PRESETS = {
     "paper": {},
-    "tiny": dict(steps=3000, lr=3e-4, min_lr=3e-5, warmup_steps=100, weight_decay=1e-2,
+    "tiny": dict(steps=3000, lr=1e-3, min_lr=1e-4, warmup_steps=100, weight_decay=1e-2,
                  kl_warmup_steps=_kl_warmup_ratio, eval_every=250, eval_batches=4, save_every=250, num_workers=0),
 }
 # Named CPU budgets for the tiny preset: at most 1 h / 3 h on a 2-core CPU at 1.5 steps/s (batch 32;

@@ -114,7 +114,7 @@ def fill_layers(cfg, layers: dict, given=(), say=None):
     """cfg with the fields not in `given` (the flags the command line gave) filled from each layer in turn, later
     layers winning: {layer name: {field: value}}, e.g. a preset, a named budget, --smoke. A value that is a function
     is a rule computed from the final values, after every layer (lfm.py's KL warmup, a fraction of the steps).
-    say(line) reports each layer's changes: "preset tiny: steps 160000 -> 3000, lr 0.0001 -> 0.0003"."""
+    say(line) reports each layer's changes: "preset tiny: steps 160000 -> 3000, lr 0.0001 -> 0.001"."""
     rules = []
     for layer, values in layers.items():
         cfg = _fill(layer, cfg, {k: v for k, v in values.items() if k not in given and not callable(v)}, say)
