@@ -24,15 +24,18 @@ CLAIMS = (
     ("xsvla", "image_only", "spatial labels vs image-only pretraining", "Avg", ("xsvla", "image_only")),
     ("lfm_only", "vanilla", "LFM without CSD", "Avg", ("lfm_only", "vanilla")),
     ("xsvla", "csd_only", "LFM with CSD", "Avg", ("xsvla", "csd_only")),
-    # stage 2's peak learning rate: 1e-3 (cosine to 1e-4) against the tiny preset's 3e-4, same 3,000 steps
-    ("xsvla_lr1e-3", "xsvla", "lr 1e-3 vs 3e-4, the full method", "Avg", None),
-    ("vanilla_lr1e-3", "vanilla", "lr 1e-3 vs 3e-4, the baseline", "Avg", None),
-    ("xsvla_lr1e-3", "vanilla_lr1e-3", "the full method against the baseline, both at lr 1e-3", "Avg",
+    # stage 2's peak learning rate: the tiny preset's 1e-3 (cosine to 1e-4) against 3e-4 (cosine to 3e-5), its value
+    # before, same 3,000 steps; then the paper's comparisons at 3e-4
+    ("xsvla", "xsvla_lr3e-4", "lr 1e-3 vs 3e-4, the full method", "Avg", None),
+    ("vanilla", "vanilla_lr3e-4", "lr 1e-3 vs 3e-4, the baseline", "Avg", None),
+    ("csd_only", "csd_only_lr3e-4", "lr 1e-3 vs 3e-4, CSD w/o LFM", "Avg", None),
+    ("lfm_only", "lfm_only_lr3e-4", "lr 1e-3 vs 3e-4, LFM only", "Avg", None),
+    ("xsvla_lr3e-4", "vanilla_lr3e-4", "the full method against the baseline, both at lr 3e-4", "Avg",
      ("xsvla", "vanilla")),
-    ("csd_only_lr1e-3", "vanilla_lr1e-3", "CSD without LFM, both at lr 1e-3", "Avg", ("csd_only", "vanilla")),
-    ("xsvla_lr1e-3", "csd_only_lr1e-3", "LFM with CSD, both at lr 1e-3", "Avg", ("xsvla", "csd_only")),
-    ("lfm_only_lr1e-3", "vanilla_lr1e-3", "LFM without CSD, both at lr 1e-3", "Avg", ("lfm_only", "vanilla")),
-    ("xsvla_lr1e-3", "lfm_only_lr1e-3", "CSD with LFM, both at lr 1e-3", "Avg", ("xsvla", "lfm_only")),
+    ("csd_only_lr3e-4", "vanilla_lr3e-4", "CSD without LFM, both at lr 3e-4", "Avg", ("csd_only", "vanilla")),
+    ("xsvla_lr3e-4", "lfm_only_lr3e-4", "CSD with LFM, both at lr 3e-4", "Avg", ("xsvla", "lfm_only")),
+    ("lfm_only_lr3e-4", "vanilla_lr3e-4", "LFM without CSD, both at lr 3e-4", "Avg", ("lfm_only", "vanilla")),
+    ("xsvla_lr3e-4", "csd_only_lr3e-4", "LFM with CSD, both at lr 3e-4", "Avg", ("xsvla", "csd_only")),
     # the same on layouts=random, the suite's first protocol (every object anywhere on the table)
     ("csd_only_random", "vanilla_random", "CSD without LFM, layouts=random", "Avg", ("csd_only", "vanilla")),
     ("xsvla_random", "lfm_only_random", "CSD with LFM, layouts=random", "Avg", ("xsvla", "lfm_only")),
