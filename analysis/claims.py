@@ -24,6 +24,21 @@ CLAIMS = (
     ("xsvla", "image_only", "spatial labels vs image-only pretraining", "Avg", ("xsvla", "image_only")),
     ("lfm_only", "vanilla", "LFM without CSD", "Avg", ("lfm_only", "vanilla")),
     ("xsvla", "csd_only", "LFM with CSD", "Avg", ("xsvla", "csd_only")),
+    ("image_only", "lfm_only", "image-only pretraining vs none, both with LFM", "Avg", ("image_only", "lfm_only")),
+    # the latent's own test: one Goal task, 20 demonstrations by one operator (record.py --styles right_mid) or by
+    # the three on the same layouts, 1,200 steps at lr 3e-4, one thread; each side pools its 20 training layouts
+    # and 20 new init states
+    (("probe_goal0_3op_latent_train_layouts", "probe_goal0_3op_latent"),
+     ("probe_goal0_3op_train_layouts", "probe_goal0_3op"), "LFM without CSD, one Goal task, three operators",
+     "Goal", ("lfm_only", "vanilla")),
+    (("probe_goal0_1op_latent_train_layouts", "probe_goal0_1op_latent"),
+     ("probe_goal0_1op_train_layouts", "probe_goal0_1op"), "LFM without CSD, one Goal task, one operator",
+     "Goal", ("lfm_only", "vanilla")),
+    (("probe_goal0_1op_train_layouts", "probe_goal0_1op"), ("probe_goal0_3op_train_layouts", "probe_goal0_3op"),
+     "one operator vs three, no latent, one Goal task", "Goal", None),
+    (("probe_goal0_1op_latent_train_layouts", "probe_goal0_1op_latent"),
+     ("probe_goal0_3op_latent_train_layouts", "probe_goal0_3op_latent"),
+     "one operator vs three, with the latent, one Goal task", "Goal", None),
     # stage 2's peak learning rate: the tiny preset's 1e-3 (cosine to 1e-4) against 3e-4 (cosine to 3e-5), its value
     # before, same 3,000 steps; then the paper's comparisons at 3e-4
     ("xsvla", "xsvla_lr3e-4", "lr 1e-3 vs 3e-4, the full method", "Avg", None),
