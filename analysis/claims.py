@@ -58,10 +58,17 @@ CLAIMS = (
      ("xsvla", "image_only")),
     ("lfm_only_random", "vanilla_random", "LFM without CSD, layouts=random", "Avg", ("lfm_only", "vanilla")),
     ("xsvla_random", "csd_only_random", "LFM with CSD, layouts=random", "Avg", ("xsvla", "csd_only")),
-    # the named budgets: --budget 1h (5,000 steps) and 3h (16,000 steps)
-    ("csd_only_1h", "vanilla_1h", "CSD without LFM, --budget 1h", "Avg", ("csd_only", "vanilla")),
-    ("csd_only_3h", "vanilla_3h", "CSD without LFM, --budget 3h", "Avg", ("csd_only", "vanilla")),
-    ("xsvla_3h", "csd_only_3h", "LFM with CSD, --budget 3h", "Avg", ("xsvla", "csd_only")),
+    # the named budgets: --budget 1h (5,000 steps) and 3h (16,000 steps); first on the default protocol at the
+    # preset's lr, then the earlier runs on layouts=random at lr 3e-4
+    ("lfm_only_1h", "vanilla_1h", "LFM without CSD, --budget 1h", "Avg", ("lfm_only", "vanilla")),
+    ("lfm_only_1h", "lfm_only", "--budget 1h vs the default 3,000 steps, LFM only", "Avg", None),
+    ("vanilla_1h", "vanilla", "--budget 1h vs the default 3,000 steps, the baseline", "Avg", None),
+    ("csd_only_random_1h", "vanilla_random_1h", "CSD without LFM, --budget 1h, layouts=random, lr 3e-4", "Avg",
+     ("csd_only", "vanilla")),
+    ("csd_only_random_3h", "vanilla_random_3h", "CSD without LFM, --budget 3h, layouts=random, lr 3e-4", "Avg",
+     ("csd_only", "vanilla")),
+    ("xsvla_random_3h", "csd_only_random_3h", "LFM with CSD, --budget 3h, layouts=random, lr 3e-4", "Avg",
+     ("xsvla", "csd_only")),
     # the spatial suite alone, 100 demonstrations, 6,000 steps, nothing held out (docs/EXPERIMENTS.md)
     ("spatial100_6k_train_layouts", "spatial100_6k_vanilla_train_layouts",
      "CSD without LFM, spatial suite, its training layouts", "Spatial", ("csd_only", "vanilla")),

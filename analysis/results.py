@@ -13,7 +13,7 @@ a one-line message naming the file, before anything is written):
           csd_only.json    lfm.py --init csd.ckpt --no_latent
           xsvla.json       csd.py; lfm.py --init csd.ckpt                               the README pipeline
         <variant>_random.json: the same rows on layouts=random (the suite's first protocol), in RESULTS.md only.
-        Any other *.json (a reduced or longer budget, e.g. xsvla_3h.json) follows under its file stem.
+        Any other *.json (a reduced or longer budget, e.g. lfm_only_1h.json) follows under its file stem.
     results/csd/<name>/results.json   `python -m analysis.csd_eval --ckpt CKPT --eval_out results/csd/<name>` (csd_eval.py), with its
         confusion_{natural,balanced}.png beside it; "default" first.
     results/latent/latent.json        latent_probe.py: probe_accuracy, chance, majority, n_train, n_test
