@@ -63,6 +63,8 @@ CLAIMS = (
     ("lfm_only_1h", "vanilla_1h", "LFM without CSD, --budget 1h", "Avg", ("lfm_only", "vanilla")),
     ("lfm_only_1h", "lfm_only", "--budget 1h vs the default 3,000 steps, LFM only", "Avg", None),
     ("vanilla_1h", "vanilla", "--budget 1h vs the default 3,000 steps, the baseline", "Avg", None),
+    ("vanilla_1h_s1", "vanilla_1h", "run to run: the baseline at --budget 1h trained with --seed 1 vs seed 0", "Avg",
+     None),
     ("csd_only_random_1h", "vanilla_random_1h", "CSD without LFM, --budget 1h, layouts=random, lr 3e-4", "Avg",
      ("csd_only", "vanilla")),
     ("csd_only_random_3h", "vanilla_random_3h", "CSD without LFM, --budget 3h, layouts=random, lr 3e-4", "Avg",
