@@ -65,6 +65,13 @@ CLAIMS = (
     ("vanilla_1h", "vanilla", "--budget 1h vs the default 3,000 steps, the baseline", "Avg", None),
     ("vanilla_1h_s1", "vanilla_1h", "run to run: the baseline at --budget 1h trained with --seed 1 vs seed 0", "Avg",
      None),
+    ("vanilla_3h", "vanilla_1h", "--budget 3h vs 1h, the baseline", "Avg", None),
+    ("vanilla_3h_step12000", "vanilla_3h_step8000", "the baseline's --budget 3h run, its save at step 12,000 vs "
+     "8,000", "Avg", None),
+    ("vanilla_3h", "vanilla_3h_step12000", "the baseline's --budget 3h run, its end (16,000) vs its save at 12,000",
+     "Avg", None),
+    ("vanilla_3h_eval_random", "vanilla_1h_eval_random", "--budget 3h vs 1h, the baseline, both evaluated on "
+     "layouts=random", "Avg", None),
     ("csd_only_random_1h", "vanilla_random_1h", "CSD without LFM, --budget 1h, layouts=random, lr 3e-4", "Avg",
      ("csd_only", "vanilla")),
     ("csd_only_random_3h", "vanilla_random_3h", "CSD without LFM, --budget 3h, layouts=random, lr 3e-4", "Avg",

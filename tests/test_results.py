@@ -74,7 +74,7 @@ def test_ablation_table_numbers_and_not_run_rows(tree):
     assert extra[1:7] == ["libero", "10 [2, 40]", "not run", "not run", "not run", "not run"]
     assert md.index("| reduced_csd3000_lfm1000 |") > md.index("| XS-VLA: CSD + LFM |")
     budget = row(md.split("How each row was produced")[1], "CSD w/o LFM")
-    assert "1500 steps of 3000 (cut short)" in budget[3] and "no latent" in budget[3] and "batch 32" in budget[3]
+    assert "1500 steps of 3000 (a save before its end)" in budget[3] and "no latent" in budget[3] and "batch 32" in budget[3]
     assert "not run (paper, LIBERO: +6.0 average)" in md  # csd_only - vanilla: vanilla missing
     assert "82.8" in row(md.split("a different benchmark")[1], "vanilla: no CSD, w/o LFM")
     assert (tree / "results/RESULTS.md").read_text() == "# Results\n\n" + md
@@ -94,7 +94,7 @@ def test_training_names_a_backbone_geometry_only_when_the_init_does_not():
     d = sim_json({"tabletop_spatial": 1}, {**TRAIN, "stop_after": 1500})  # a planned stop, not an interruption
     assert "1500 steps of 3000 (stopped by --stop_after)" in results.training(d)
     d = sim_json({"tabletop_spatial": 1}, {**TRAIN, "stop_after": 2000})  # interrupted before its planned stop
-    assert "1500 steps of 3000 (cut short)" in results.training(d)
+    assert "1500 steps of 3000 (a save before its end)" in results.training(d)
 
 
 def test_one_suite_claim_compares_that_suite(tree):
