@@ -195,7 +195,8 @@ def training(d: dict) -> str:
         return f"not recorded in {ckpt.get('path')}"
     steps, done = tc.get("steps"), tc.get("step", tc.get("steps"))
     hold = tc.get("holdout_frac", 0.1)
-    stopped = "stopped by --stop_after" if tc.get("stop_after") and tc.get("stop_after") == done else "a save before its end"
+    planned = tc.get("stop_after") and tc.get("stop_after") == done
+    stopped = "stopped by --stop_after" if planned else "a save before its end"
     vlm = (ckpt.get("model_config") or {}).get("vlm")  # a named geometry (--vlm tiny64) when it is not the init
     init = f"init {tc.get('init')}" + (f" (vlm {vlm})" if vlm not in (None, "tiny", tc.get("init")) else "")
     parts = [f"preset {tc.get('preset')}", init, f"data {tc.get('dataset')}"
