@@ -17,7 +17,7 @@ Implements the paper's Method §Stage 2 and App. A.1 "Transfer" / App. A.2 (each
   flow       THE PAPER'S CONVENTION (the opposite of SmolVLA/openpi):
                  A_tau = (1 - tau) * eps + tau * A,   u = A - eps,   tau = 0 noise, tau = 1 data,
              Euler from tau = 0 to tau = 1. Loss = lambda_fm * Huber_delta(v - u) over unpadded action elements
-             + kl_weight * KL(q || N(0, I)).
+             + kl_weight * max(KL(q || N(0, I)), kl_free_nats)   (kl_free_nats 0: the plain KL).
 
 Choices where the paper is silent (source in brackets):
   - tau ~ 0.999 * Beta(1.0, 1.5): SmolVLA draws t = 0.001 + 0.999 * Beta(1.5, 1.0) with t = 1 noise; tau = 1 - t,
@@ -99,6 +99,8 @@ class XSVLAConfig:
     tau_max: float = 0.999            # SmolVLA's 0.001 offset, converted
     huber_delta: float = 1.0          # H_delta threshold [silent; torch default]
     lambda_fm: float = 1.0            # weight of the flow loss
+    kl_free_nats: float = 0.0         # KL term floored at this many nats, max(KL, free): below it z is free [silent;
+                                      # 0 = the plain KL; free bits, Kingma et al. 2016; DreamerV2's free nats]
     freeze_vision: bool = False       # App. A.2: everything trains in stage 2; True freezes the vision tower
 
     def __post_init__(self):
@@ -113,6 +115,7 @@ class XSVLAConfig:
                   (c.integrator in ("euler", "midpoint"), f"integrator must be euler|midpoint, got {c.integrator!r}"),
                   (c.beta_alpha > 0 and c.beta_beta > 0, "beta_alpha and beta_beta must be > 0"),
                   (0 < c.tau_max <= 1, f"tau_max must be in (0, 1], got {c.tau_max}"),
+                  (c.kl_free_nats >= 0, f"kl_free_nats must be >= 0, got {c.kl_free_nats}"),
                   (c.num_steps >= 1, f"num_steps must be >= 1, got {c.num_steps}")]
         for ok, msg in checks:
             if not ok:
@@ -420,7 +423,7 @@ class XSVLA(nn.Module):
         v = self.velocity(prefix, A_tau, tau)
         l_fm = masked_mean(F.huber_loss(v, u.float(), reduction="none", delta=self.cfg.huber_delta), ~pad)
         l_kl = kl_divergence(mu, logvar) if mu is not None else l_fm.new_zeros(())
-        loss = self.cfg.lambda_fm * l_fm + kl_weight * l_kl
+        loss = self.cfg.lambda_fm * l_fm + kl_weight * l_kl.clamp(min=self.cfg.kl_free_nats)  # free nats: no pull below
         metrics = {"loss": loss.detach(), "flow_loss": l_fm.detach(), "kl": l_kl.detach()}
         if mu is not None:
             metrics["mu"] = mu.detach()
