@@ -43,6 +43,10 @@ Choices where the paper is silent (named, with their source):
   resumed run repeats an uninterrupted one exactly on CPU (same thread count), and the order
   does not depend on the number of DataLoader workers.
 - `--batch_size` is per process; the effective batch is batch_size x world size.
+- `--ema_decay d` (off by default, as in SmolVLA): the checkpoint holds an exponential moving average of the
+  weights (make_ema: torch's AveragedModel, decay min(d, (1 + n) / (10 + n)) after n updates, TensorFlow's rule),
+  which sim_eval.py then loads and the held-out diagnostic scores (eval_*; the trained weights as eval_raw_*);
+  the trained weights live in the training state, so --resume continues them exactly.
 - no image augmentation by default (SmolVLA's; the paper names none for stage 2). `--random_shift N`
   moves each training image by up to N px (augment.random_shift, DrQ's), a study flag.
 """
@@ -116,6 +120,8 @@ class TrainConfig:
     random_shift: int = 0  # stage-2 image augmentation: random shift of up to N px per image (paper silent, SmolVLA 0)
     kl_weight: float = 3e-3  # lambda_KL after warmup [silent; this repo's choice from the z = 0 diagnostic]
     kl_warmup_steps: int = PAPER_KL_WARMUP  # lambda_KL linear warmup from 0 (App. A.2: 10,000)
+    ema_decay: float = 0.0  # >0: save and evaluate an exponential moving average of the weights with this decay
+    #                         (ema_decay_at); the raw weights train and resume [silent; 0 = none, as SmolVLA]
     eval_every: int = 5000  # held-out z / z = 0 diagnostic interval (steps)
     eval_batches: int = 8  # held-out batches per diagnostic
     save_every: int = 10_000  # checkpoint interval (steps)
@@ -141,6 +147,8 @@ class TrainConfig:
             raise ValueError(f"--holdout_frac {self.holdout_frac}: expected a value in [0, 1)")
         if self.flow_samples < 1:
             raise ValueError(f"--flow_samples {self.flow_samples}: expected a positive integer")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"--ema_decay {self.ema_decay}: expected a value in [0, 1) (0: no averaging)")
 
     def layers(self) -> dict:
         """What fills the fields not given, later layers winning: the preset, the named budget, --smoke."""
@@ -189,6 +197,19 @@ def kl_weight_at(step: int, kl_weight: float, warmup_steps: int) -> float:
     if warmup_steps <= 0:
         return kl_weight
     return kl_weight * min(1.0, step / warmup_steps)
+
+
+def ema_decay_at(updates: int, decay: float) -> float:
+    """The averaging decay after `updates` averaged steps: min(decay, (1 + n) / (10 + n)), so that the first averages
+    are not dominated by the initial weights [TensorFlow's ExponentialMovingAverage with num_updates]."""
+    return min(decay, (1 + updates) / (10 + updates))
+
+
+def make_ema(policy, decay: float) -> torch.optim.swa_utils.AveragedModel:
+    """An averaged copy of the policy (torch's AveragedModel), updated with ema_decay_at after each step."""
+    def lerp(averaged, current, n):  # AveragedModel's multi_avg_fn: (averaged params, current params, updates so far)
+        torch._foreach_lerp_(averaged, current, 1.0 - ema_decay_at(int(n), decay))
+    return torch.optim.swa_utils.AveragedModel(policy, multi_avg_fn=lerp)
 
 
 # ----------------------------------------------------------------------------- data
@@ -272,11 +293,12 @@ def build_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], s
     return policy
 
 
-def save_checkpoint(out: Path, policy, optimizer, step: int, train_config: dict, metrics_path: Path):
-    """out/ atomically (runtime.atomic_dir): the policy (XSVLA.save_pretrained), the optimizer and step, the metrics."""
+def save_checkpoint(out: Path, policy, optimizer, step: int, train_config: dict, metrics_path: Path, extra=None):
+    """out/ atomically (runtime.atomic_dir): the policy (XSVLA.save_pretrained), the optimizer and step (and `extra`,
+    the raw weights where the saved policy is their average), the metrics."""
     with runtime.atomic_dir(out) as tmp:
         policy.save_pretrained(tmp, stats=policy.stats, train_config={**train_config, "step": step})
-        torch.save({"step": step, "optimizer": optimizer.state_dict()}, tmp / TRAIN_STATE)
+        torch.save({"step": step, "optimizer": optimizer.state_dict(), **(extra or {})}, tmp / TRAIN_STATE)
         if metrics_path.exists():
             shutil.copyfile(metrics_path, tmp / "metrics.jsonl")
 
@@ -342,8 +364,10 @@ class NonFiniteLoss(Exception):
 class Trainer:
     """One visible training loop; rank 0 logs and writes, every rank trains its shard."""
 
-    def __init__(self, cfg, policy, optimizer, train_ds, eval_set, device, rank, world, start, bf16, commands=None):
+    def __init__(self, cfg, policy, optimizer, train_ds, eval_set, device, rank, world, start, bf16, commands=None,
+                 ema=None):
         self.cfg, self.policy, self.opt, self.train_ds = cfg, policy, optimizer, train_ds
+        self.ema = ema  # AveragedModel (make_ema) when --ema_decay > 0: what is saved and evaluated
         self.commands = commands or {}  # this run's command line and the stage-1 run's (--init), saved with each step
         self.eval_set, self.device, self.rank, self.world, self.step = eval_set, device, rank, world, start
         self.bf16 = bf16
@@ -400,6 +424,8 @@ class Trainer:
         if not torch.isfinite(gnorm):
             raise NonFiniteLoss(f"grad norm {gnorm.item()} (loss {vals[0].item()})")
         self.opt.step()
+        if self.ema is not None:
+            self.ema.update_parameters(self.policy)
         self.step += 1
         loss_v, flow_v, kl_v = vals.tolist()
         return {"step": self.step, "loss": loss_v, "flow_loss": flow_v, "kl": kl_v, "kl_weight": klw, "lr": lr,
@@ -409,23 +435,30 @@ class Trainer:
         if self.rank == 0:
             run = {"world_size": self.world, "data_layouts": record.recorded_layouts(self.train_ds.ds.info),
                    **self.commands}
-            save_checkpoint(self.out, self.policy, self.opt, self.step, dataclasses.asdict(self.cfg) | run,
-                            self.metrics_path)
+            saved, extra = self.policy, None
+            if self.ema is not None:  # the average is the policy; the raw weights go on training after a resume
+                saved, extra = self.ema.module, {"weights": self.policy.state_dict(), "ema_decay": self.cfg.ema_decay,
+                                                 "ema_updates": int(self.ema.n_averaged)}
+            save_checkpoint(self.out, saved, self.opt, self.step, dataclasses.asdict(self.cfg) | run,
+                            self.metrics_path, extra)
         self.last_saved = self.step
 
-    def held_out_eval(self) -> dict:
-        """z_diagnostic() on the fixed diagnostic frames (eval_batches_for), as the model is now."""
+    def held_out_eval(self, policy=None) -> dict:
+        """z_diagnostic() on the fixed diagnostic frames (eval_batches_for) of `policy`, by default the one saved
+        (the average with --ema_decay, else the trained weights), as it is now."""
+        policy = policy or (self.ema.module if self.ema is not None else self.policy)
         held_ds, index_lists = self.eval_set
-        batches = (to_device(torch.utils.data.default_collate([held_ds[i] for i in idx]), self.policy, self.device)
+        batches = (to_device(torch.utils.data.default_collate([held_ds[i] for i in idx]), policy, self.device)
                    for idx in index_lists)
-        return z_diagnostic(self.policy, batches, len(index_lists), seed=12345, autocast=self.autocast)
+        return z_diagnostic(policy, batches, len(index_lists), seed=12345, autocast=self.autocast)
 
     def run_eval(self, fh, bar):
         if self.rank != 0 or not self.eval_set[1]:
             return
         ev = self.held_out_eval()
         split = "heldout" if self.cfg.holdout_frac > 0 else "train"
-        self.log(fh, {"step": self.step, "eval_split": split, **{f"eval_{k}": v for k, v in ev.items()}})
+        raw = {} if self.ema is None else {f"eval_raw_{k}": v for k, v in self.held_out_eval(self.policy).items()}
+        self.log(fh, {"step": self.step, "eval_split": split, **{f"eval_{k}": v for k, v in ev.items()}, **raw})
         bar.write(f"step {self.step} eval ({split}): flow z {ev['flow_loss_z']:.4f}  z=0 {ev['flow_loss_z0']:.4f}  "
                   f"gap {100 * ev['z0_gap']:+.1f}% (prior z {100 * ev['zprior_gap']:+.1f}%)  kl {ev['kl']:.3f}  action mse z=0 {ev['action_mse_z0']:.4f}")
 
@@ -520,6 +553,18 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, comm
     make = lambda eps: data.ChunkDataset(ds, mcfg.chunk_size, image_keys, cfg.state_key, cfg.action_key, eps,
                                          policy.stats, mcfg.image_size)
     train_ds, held_ds = make(train_eps), make(held_eps or train_eps)
+    ema = None
+    if cfg.ema_decay > 0:
+        ema = make_ema(policy, cfg.ema_decay)  # on --resume, the checkpoint's weights: the average so far
+        if state is not None:
+            if "weights" not in state:
+                raise SystemExit(f"lfm.py: --resume {cfg.out}: the checkpoint trained without --ema_decay; "
+                                 f"resume it without the flag")
+            policy.load_state_dict(state["weights"])
+            ema.n_averaged.fill_(int(state["ema_updates"]))
+    elif state is not None and "weights" in state and not cfg.diagnose:  # --diagnose reads the saved average
+        raise SystemExit(f"lfm.py: --resume {cfg.out}: the checkpoint averages its weights; resume it with "
+                         f"--ema_decay {state['ema_decay']}")
     optimizer = make_optimizer(policy, cfg)
     if state is not None:
         optimizer.load_state_dict(state["optimizer"])
@@ -536,7 +581,7 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, comm
     init_cfg = Path(cfg.init) / "csd_config.json"
     commands = {"command": command, "init_command": json.loads(init_cfg.read_text()).get("command", "")
                 if cfg.init.lower() != "none" and init_cfg.is_file() else ""}
-    return Trainer(cfg, policy, optimizer, train_ds, eval_set, device, rank, world, start, bf16, commands)
+    return Trainer(cfg, policy, optimizer, train_ds, eval_set, device, rank, world, start, bf16, commands, ema)
 
 
 def diagnose(cfg: TrainConfig, overrides: dict, policy_cls=model.XSVLA) -> dict:

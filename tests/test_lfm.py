@@ -186,6 +186,49 @@ def test_ctrl_c_saves_and_resume_gives_the_same_losses_as_a_straight_run(dataset
     assert "--resume" in str(e.value)
 
 
+def test_ema_decay_warms_up_and_averages():
+    assert lfm.ema_decay_at(0, 0.999) == 0.1 and lfm.ema_decay_at(90, 0.999) == 0.91
+    assert lfm.ema_decay_at(10**6, 0.999) == 0.999
+    net = torch.nn.Linear(1, 1, bias=False)
+    ema = lfm.make_ema(net, 0.5)
+    for w in (1.0, 3.0, 5.0):
+        net.weight.data.fill_(w)
+        ema.update_parameters(net)
+    first = 1.0 * 2 / 11 + 3.0 * 9 / 11  # the first update copies; then decay min(0.5, 2/11), then min(0.5, 3/12)
+    assert math.isclose(ema.module.weight.item(), 0.25 * first + 0.75 * 5.0, rel_tol=1e-6)
+
+
+def test_ema_is_what_is_saved_and_evaluated_and_resumes_exactly(dataset, tmp_path, monkeypatch):
+    straight, out = tmp_path / "ema.ckpt", tmp_path / "ema_resumed.ckpt"
+    run(dataset, straight, "--ema_decay", "0.9")
+    state = torch.load(straight / lfm.TRAIN_STATE, weights_only=True)
+    saved = model.XSVLA.from_pretrained(str(straight)).state_dict()
+    assert state["ema_updates"] == 4 and state["ema_decay"] == 0.9
+    assert any(not torch.equal(v, saved[k]) for k, v in state["weights"].items())  # the average, not the last weights
+    evals = [m for m in metrics(straight) if "eval_flow_loss_z0" in m]
+    assert all(m["eval_flow_loss_z"] != m["eval_raw_flow_loss_z"] for m in evals)  # both curves, not one twice
+    step = lfm.Trainer.train_step
+
+    def interrupted(self, items):
+        if self.step == 2:
+            raise KeyboardInterrupt
+        return step(self, items)
+
+    monkeypatch.setattr(lfm.Trainer, "train_step", interrupted)
+    with pytest.raises(SystemExit):
+        run(dataset, out, "--ema_decay", "0.9", "--save_every", "100")
+    monkeypatch.setattr(lfm.Trainer, "train_step", step)
+    with pytest.raises(SystemExit, match="--ema_decay 0.9"):
+        run(dataset, out, "--resume")
+    run(dataset, out, "--resume", "--ema_decay", "0.9")
+    resumed = model.XSVLA.from_pretrained(str(out)).state_dict()
+    assert all(torch.equal(v, resumed[k]) for k, v in saved.items())
+    raw = torch.load(out / lfm.TRAIN_STATE, weights_only=True)["weights"]
+    assert all(torch.equal(v, raw[k]) for k, v in state["weights"].items())
+    with pytest.raises(SystemExit, match="--ema_decay 1.0: expected a value in"):
+        run(dataset, tmp_path / "bad.ckpt", "--ema_decay", "1")
+
+
 def test_missing_feature_fails_before_training(dataset, tmp_path):
     out = tmp_path / "x.ckpt"
     with pytest.raises(SystemExit) as e:

@@ -53,6 +53,34 @@ def test_kl_zero_at_prior_positive_elsewhere():
     assert M.kl_divergence(zero + 0.3, zero).item() > 0 and M.kl_divergence(zero, zero - 0.5).item() > 0
 
 
+def test_free_nats_floor_the_kl_term_and_stop_its_pull_below(policy):
+    """loss = flow + w * max(KL, kl_free_nats): under the floor the KL term is a constant, with no gradient."""
+    batch, w = make_batch(policy, B=2), 0.5
+    eps, tau = torch.randn_like(batch["actions"]), torch.full((2,), 0.3)
+
+    def cvae_grads(weight):
+        torch.manual_seed(0)  # the same posterior draw each time
+        loss, m = policy(batch, kl_weight=weight, eps=eps, tau=tau)
+        policy.zero_grad(set_to_none=True)
+        loss.backward()
+        return loss, m, torch.cat([p.grad.flatten() for p in policy.cvae.parameters()])
+
+    policy.train()
+    try:
+        for free in (0.0, 1e6):
+            policy.cfg.kl_free_nats = free
+            loss, m, g = cvae_grads(w)
+            assert m["kl"] > 0 and torch.isclose(loss, m["flow_loss"] + w * max(m["kl"], torch.tensor(free)))
+            same = torch.allclose(g, cvae_grads(0.0)[2], rtol=0, atol=1e-12)  # against the flow loss alone
+            assert same == (free > 0)
+    finally:
+        policy.cfg.kl_free_nats = 0.0
+        policy.zero_grad(set_to_none=True)
+        policy.eval()
+    with pytest.raises(ValueError, match="kl_free_nats must be >= 0"):
+        M.XSVLAConfig(kl_free_nats=-1.0)
+
+
 def test_inference_bypasses_cvae_and_uses_z_zero(policy):
     seen = []
     h1 = policy.cvae.register_forward_hook(lambda *a: seen.append("cvae"))
