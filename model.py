@@ -66,8 +66,9 @@ from xsvla.backbone import PAPER_VLM, load_processor, load_vlm
 
 # ----------------------------------------------------------------------------------------------- config
 PRESETS = {"paper": {},  # each lists only what it changes from XSVLAConfig's defaults (the paper's)
+           # the embedded default; chunk 16 with 8 executed (docs/EXPERIMENTS.md: neither 4 nor all 16 beat 8 clearly)
            "tiny": dict(vlm="tiny", num_vlm_layers=4, chunk_size=16, n_action_steps=8, image_size=128,
-                        cvae_layers=2, cvae_ff=1024)}  # the embedded default; chunk 16, 8 executed: DESIGN.md's probe
+                        cvae_layers=2, cvae_ff=1024)}
 
 
 @dataclass
@@ -76,7 +77,8 @@ class XSVLAConfig:
     pretrained: bool = True           # False: random weights from the embedded geometry (no download; tests, bench)
     num_vlm_layers: int = 16          # retained text layers: the first 16 of SmolVLM2's 30 (App. A.1 Transfer)
     chunk_size: int = 50              # k, actions per chunk [silent; SmolVLA 50]
-    n_action_steps: int = 50          # actions executed per chunk [silent; SmolVLA executes its whole chunk]
+    n_action_steps: int = 10          # actions executed per chunk before predicting again [silent; SmolVLA's LIBERO
+    # setting: its paper's Table 13 gives 82.8 % with 10 executed against 51.8 % with all 50]
     state_dim: int = 8                # proprioceptive state (tabletop and LIBERO: 8)
     action_dim: int = 7               # [dx, dy, dz, droll, dpitch, dyaw, gripper]
     num_cameras: int = 2              # agentview + wrist
@@ -503,7 +505,10 @@ class XSVLA(nn.Module):
         if not (ckpt / "config.json").exists():
             raise FileNotFoundError(f"{ckpt}: no config.json (expected a folder written by XSVLA.save_pretrained)")
         meta = json.loads((ckpt / "config.json").read_text())
-        cfg = cls.config_class.from_dict(meta["xsvla"])
+        recorded, note = as_recorded(meta)
+        if note:
+            print(f"{ckpt}: {note}")
+        cfg = cls.config_class.from_dict(recorded)
         vlm = SmolVLMForConditionalGeneration(SmolVLMConfig.from_dict(meta["vlm_config"]))
         processor = load_processor(ckpt) if (ckpt / "processor_config.json").exists() else None
         policy = cls(cfg, vlm, processor)
@@ -512,6 +517,22 @@ class XSVLA(nn.Module):
             policy.stats = json.loads((ckpt / "stats.json").read_text())
             check_stats(policy.stats, cfg)
         return policy.to(device)
+
+
+def as_recorded(meta: dict) -> tuple[dict, str]:
+    """config.json's "xsvla" with the actions executed per chunk it was written with, and a one-line note where that
+    differs from its preset's default today (a paper checkpoint written while that was 50, the whole chunk, keeps
+    50), else "". A config.json without the field executes its whole chunk, the rule it predates."""
+    d, preset = dict(meta["xsvla"]), (meta.get("train_config") or {}).get("preset")
+    default = PRESETS.get(preset, {}).get("n_action_steps", XSVLAConfig.n_action_steps)
+    recorded = "n_action_steps" in d
+    d.setdefault("n_action_steps", d.get("chunk_size", XSVLAConfig.chunk_size))
+    if d["n_action_steps"] == default:
+        return d, ""
+    return d, (f"executes {d['n_action_steps']} actions per chunk, " +
+               ("as its config.json records" if recorded else "its whole chunk (its config.json records none)") +
+               (f"; the {preset} preset now executes {default}" if preset else f"; the default is now {default}") +
+               " (sim_eval.py --n_action_steps N overrides it)")
 
 
 def load_policy(path, device="cpu", want: dict | None = None, policy_cls: type[XSVLA] = XSVLA) -> XSVLA:
