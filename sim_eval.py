@@ -1,9 +1,10 @@
 """Closed-loop evaluation of an XS-VLA policy on the embedded tabletop suites or on real LIBERO.
 
 Implements the paper's benchmark protocol (§Experiments "Evaluation", SmolVLA's protocol): 10 episodes per task
-with a fixed seed, success rate per suite and their average, average environment steps per episode (the ablation
-table's "Avg. Steps / Episode"). `--policy expert` (tabletop only) and `--policy random` run the scripted expert
-and uniform random actions through the same loop, as upper and lower anchors.
+with a fixed seed (on LIBERO every one of a task's 50 init states, 500 episodes a suite, as openpi's and OpenVLA's
+LIBERO evaluations run them), success rate per suite and their average, average environment steps per episode (the
+ablation table's "Avg. Steps / Episode"). `--policy expert` (tabletop only) and `--policy random` run the scripted
+expert and uniform random actions through the same loop, as upper and lower anchors.
 
 Protocol (choices where the paper is silent, with their source):
 - Episode e of task t uses fixed init state (seed + e) % 50 of that task (LIBERO ships 50 per task; the tabletop
@@ -18,7 +19,7 @@ Protocol (choices where the paper is silent, with their source):
   Without --video_dir the tabletop cameras are rendered only when a new chunk is predicted (same pixels,
   n_action_steps x less render).
 - Per-suite step limits: tabletop.STEP_LIMITS; LIBERO 220 / 280 / 300 / 520 (spatial / object / goal / 10, the
-  limits of LIBERO's and LeRobot's evaluation). Steps counted are policy steps (LIBERO's settling steps excluded).
+  limits of openpi's LIBERO evaluation). Steps counted are policy steps (LIBERO's settling steps excluded).
 - LIBERO (libero_env.py): env.reset(), set_init_state(init_states[i]), 10 no-op steps (action [0,0,0,0,0,0,-1],
   LIBERO's and LeRobot's num_steps_wait) before the policy acts; success is env.check_success().
   Observation mapping to the LeRobot LIBERO dataset (HuggingFaceVLA/libero): images = the renderer's
@@ -83,7 +84,7 @@ from tqdm import tqdm
 import data
 import model
 from sim import expert, record, tabletop
-from sim.libero_env import LIBERO_STEP_LIMITS, LiberoEnv, import_libero, libero_task_names
+from sim.libero_env import LIBERO_INIT_STATES, LIBERO_STEP_LIMITS, LiberoEnv, import_libero, libero_task_names
 from sim.results_format import (EPISODE_OPTIONAL, EPISODE_SCHEMA, approach_summary, format_table, layouts_note,
                                 validate_results, wilson)
 from sim.video import EpisodeVideo, contact_sheet
@@ -97,7 +98,7 @@ class EvalConfig:
     ckpt: str = "lfm.ckpt"  # policy checkpoint folder written by lfm.py (--policy model)
     suite: str = "tabletop_all"  # tabletop_{spatial,object,goal,long,all} or libero_{spatial,object,goal,10,all}
     policy: str = "model"  # model | expert (scripted, tabletop only) | random (uniform in [-1, 1])
-    episodes_per_task: int = 10  # paper: 10 per task
+    episodes_per_task: int = 0  # 0: the suite's protocol, 10 a tabletop task (paper), a LIBERO task's 50 init states
     tasks: str = ""  # comma-separated task ids to run (default: every task of the suite)
     seed: int = 0  # episode e uses init state (seed + e) % 50 and a noise seed derived from it
     workers: int = 0  # local worker processes, each with its own simulators and policy (0: one per core; GPU: 1)
@@ -125,6 +126,8 @@ class EvalConfig:
             gpu = self.device != "cpu" and torch.cuda.is_available()
             local = int(os.environ.get("LOCAL_WORLD_SIZE", os.environ.get("WORLD_SIZE", "1")))
             self.workers = 1 if gpu else max(1, (os.cpu_count() or 1) // local)
+        if self.episodes_per_task == 0:  # LIBERO: each init state once (openpi's and OpenVLA's num_trials_per_task)
+            self.episodes_per_task = LIBERO_INIT_STATES if self.suite.startswith("libero") else 10
         for name in ("episodes_per_task", "workers"):
             if getattr(self, name) < 1:
                 raise SystemExit(f"--{name} must be >= 1, got {getattr(self, name)}")
@@ -490,7 +493,9 @@ def summarize(cfg: EvalConfig, results: list[dict], config: dict, timing: dict) 
                           "steps_per_episode": sum(r["steps"] for r in tr) / len(tr),
                           "results": [{k: r[k] for k in (*EPISODE_SCHEMA, *EPISODE_OPTIONAL) if k in r} for r in tr]})
         k = sum(r["success"] for r in rs)
+        inits = None if cfg.demo_layouts else min(len({r["init_state"] for r in t["results"]}) for t in tasks)
         suites[s] = {"success": k / len(rs), "ci95": list(wilson(k, len(rs))), "episodes": len(rs),
+                     "init_states_per_task": inits,
                      "steps_per_episode": sum(r["steps"] for r in rs) / len(rs),
                      "failures": dict(sorted(Counter(r["reason"] for r in rs if not r["success"]).items())),
                      "tasks": tasks, "approach": approach_summary(rs)}
@@ -512,7 +517,8 @@ def run_config(cfg: EvalConfig, argv: list[str], prog: str = "sim_eval.py") -> d
     if cfg.policy == "model":
         raw = json.loads((Path(cfg.ckpt) / "config.json").read_text())
         ckpt = {"path": str(Path(cfg.ckpt).resolve()), "model_config": raw.get("xsvla"),
-                "train_config": raw.get("train_config") or None}
+                "train_config": raw.get("train_config") or None,
+                "n_action_steps": cfg.n_action_steps or model.as_recorded(raw)[0]["n_action_steps"]}  # executed
     return {"command": runtime.command_line(prog, argv), "eval": dataclasses.asdict(cfg),
             "world_size": int(os.environ.get("WORLD_SIZE", "1")), "versions": versions, "checkpoint": ckpt}
 

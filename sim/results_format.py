@@ -6,6 +6,8 @@ The format (`sim_eval.py --json`; RESULTS_SCHEMA, checked by validate_results):
     {"layouts": "libero" | "random",         # the layout protocol (tabletop.LAYOUTS; LIBERO suites: "libero")
      "train_layouts": str | null,            # the checkpoint's demonstrations' protocol (null: not recorded)
      "suites": {suite: {"success": float, "ci95": [lo, hi], "steps_per_episode": float, "episodes": int,
+                        "init_states_per_task": int | null,  # the fewest distinct init states a task ran (newer
+                                                             # files; null: --demo_layouts replayed recordings)
                         "failures": {reason: int},
                         "tasks": [{"task_id": int, "instruction": str, "success": float,
                                    "steps_per_episode": float, "episodes": int,
@@ -18,13 +20,15 @@ The format (`sim_eval.py --json`; RESULTS_SCHEMA, checked by validate_results):
                                             "grasp": {stage: int} (pick tasks' episodes; newer files)}}},
      "average": float,                       # mean of the suites' success rates (the paper's "Avg.")
      "config": {"command": str, "eval": {...flags...}, "world_size": int, "versions": {...},
-                "checkpoint": null | {"path": str, "model_config": {...}, "train_config": {...} | null}},
+                "checkpoint": null | {"path": str, "model_config": {...}, "train_config": {...} | null,
+                                      "n_action_steps": int (actions executed per chunk; newer files)}},
      "timing": {"wall_s", "setup_s", "policy_s", "sim_s", "cpu_s", "steps", "policy_ms_per_step",
                 "sim_ms_per_step", "episodes_per_min"}}
     # policy_s / sim_s / setup_s: wall seconds summed over processes (sim includes rendering); cpu_s: their CPU time
 
-Older files lack the optional fields (per episode reached / target_cm, then grasp / low_cm, let_go, pinch_cm; per suite approach and
-its grasp counts); they still validate, and results.py marks what they do not record.
+Older files lack the optional fields (per episode reached / target_cm, then grasp / low_cm, let_go, pinch_cm; per suite
+approach and its grasp counts, init_states_per_task; the checkpoint's n_action_steps); they still validate, and
+results.py marks what they do not record.
 """
 import math
 import statistics
@@ -93,6 +97,9 @@ def validate_results(d: dict) -> None:
             raise ValueError(f"results.suites.{name}.ci95: {s['ci95']} does not bracket success {s['success']}")
         if sum(s["failures"].values()) != len(eps) - k:
             raise ValueError(f"results.suites.{name}.failures: does not count every failed episode")
+        n_init = s.get("init_states_per_task")
+        if n_init is not None and n_init != min(len({ep["init_state"] for ep in t["results"]}) for t in s["tasks"]):
+            raise ValueError(f"results.suites.{name}.init_states_per_task: {n_init} disagrees with the episode records")
         for i, ep in enumerate(eps):
             check_schema({k: v for k, v in ep.items() if k in EPISODE_OPTIONAL},
                          {k: t for k, t in EPISODE_OPTIONAL.items() if k in ep}, f"results.suites.{name} episode {i}")
@@ -122,8 +129,9 @@ def format_table(d: dict) -> str:
     lines = [f"layouts: {d['layouts']}"] + [n for n in [layouts_note(d)] if n]
     for name, s in d["suites"].items():
         lo, hi = s["ci95"]
+        inits = f", {s['init_states_per_task']} init states a task" if s.get("init_states_per_task") else ""
         lines.append(f"\n{name}: success {s['success']:.3f}  95% CI [{lo:.3f}, {hi:.3f}]  "
-                     f"steps/episode {s['steps_per_episode']:.1f}  ({s['episodes']} episodes)")
+                     f"steps/episode {s['steps_per_episode']:.1f}  ({s['episodes']} episodes{inits})")
         lines.append(f"  {'task':>4}  {'success':>7}  {'steps':>6}  instruction")
         for t in s["tasks"]:
             k = sum(ep["success"] for ep in t["results"])

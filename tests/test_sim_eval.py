@@ -305,6 +305,7 @@ def test_libero_smoke_rollout_every_suite(tmp_path, tiny_ckpt):
     for name, s in out["suites"].items():
         ep = s["tasks"][0]["results"][0]
         assert ep["steps"] == 3 and ep["reason"] == "timeout" and ep["error"] is None, (name, ep)
+        assert s["init_states_per_task"] == 1  # --episodes_per_task 1 lowers the default 50
         assert s["tasks"][0]["instruction"] == libero_env.libero_task_names(name)[0]
 
 
