@@ -28,9 +28,8 @@ Choices where the paper is silent (named, with their source):
   changes). lambda_FM = 1 (only the ratio
   to lambda_KL matters; model flag --lambda_fm). The final lambda_KL = 10 is ACT's kl_weight (the
   paper gives only the warmup length; ACT's CVAE uses the same reductions, KL summed over the latent
-  and averaged over the batch). A probe of lambda_KL from 3e-3 to 10 (docs/EXPERIMENTS.md) chose it
-  by the z = 0 criterion: from 1e-2 up the held-out latent is empty by step 500 and z = 0 costs under
-  1 % flow loss, while at 3e-3 it is bistable and may leak the chunk through z.
+  and averaged over the batch). In a probe of lambda_KL from 3e-3 to 10 (docs/EXPERIMENTS.md) the
+  latent is bistable at 3e-3 and may leak the chunk through z; from 1e-2 up it is empty by step 500.
 - bf16 autocast: on CUDA, and on CPU for the paper geometry where the CPU has AMX or AVX-512
   BF16 (runtime.cpu_bf16_matmul); the tiny preset trains in fp32 on CPU, where bf16 is slower at
   its size (--dtype to force; the rule is runtime.use_bf16, which csd.py shares).
@@ -120,7 +119,7 @@ class TrainConfig:
     grad_clip: float = 10.0  # max global grad norm [silent; SmolVLA 10]
     flow_samples: int = 1  # (tau, eps) draws per encoded prefix, loss their mean (XSVLA.forward) [silent; SmolVLA 1]
     random_shift: int = 0  # stage-2 image augmentation: random shift of up to N px per image (paper silent, SmolVLA 0)
-    kl_weight: float = 10.0  # lambda_KL after warmup [silent; ACT's 10, which the z = 0 probe keeps safe]
+    kl_weight: float = 10.0  # lambda_KL after warmup [silent; ACT's 10; at 3e-3 the latent may leak the chunk]
     kl_warmup_steps: int = PAPER_KL_WARMUP  # lambda_KL linear warmup from 0 (App. A.2: 10,000)
     ema_decay: float = 0.0  # >0: save and evaluate an exponential moving average of the weights with this decay
     #                         (ema_decay_at); the raw weights train and resume [silent; 0 = none, as SmolVLA]
