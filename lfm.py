@@ -29,7 +29,9 @@ Choices where the paper is silent (named, with their source):
   to lambda_KL matters; model flag --lambda_fm). The final lambda_KL = 10 is ACT's kl_weight (the
   paper gives only the warmup length; ACT's CVAE uses the same reductions, KL summed over the latent
   and averaged over the batch). In a probe of lambda_KL from 3e-3 to 10 (docs/EXPERIMENTS.md) the
-  latent is bistable at 3e-3 and may leak the chunk through z; from 1e-2 up it is empty by step 500.
+  latent is bistable at 3e-3 and may leak the chunk through z; from 1e-2 up it is empty by step 500,
+  and the tiny preset's z dropout (model.XSVLAConfig.z_dropout, not in the paper) keeps z = 0 an input
+  the decoder trains on.
 - bf16 autocast: on CUDA, and on CPU for the paper geometry where the CPU has AMX or AVX-512
   BF16 (runtime.cpu_bf16_matmul); the tiny preset trains in fp32 on CPU, where bf16 is slower at
   its size (--dtype to force; the rule is runtime.use_bf16, which csd.py shares).
@@ -179,10 +181,6 @@ def parse_args(argv=None, model_config=model.XSVLAConfig) -> tuple[TrainConfig, 
     """Flat flags from TrainConfig and from model_config (model.XSVLAConfig, or a study's subclass) -> (the resolved
     TrainConfig, the model flags given). The preset, budget and --smoke fill what the command line did not give,
     and say what they change; model flags default to the model preset's values."""
-    args = sys.argv[1:] if argv is None else argv
-    if model_config is model.XSVLAConfig and any(a.split("=")[0] == "--z_dropout" for a in args):
-        raise SystemExit("lfm.py: --z_dropout is a study option, not the paper's model; it trains with "
-                         "`python -m analysis.z_dropout` and the same flags")
     cfg, given = runtime.parse(TrainConfig, argv, doc=__doc__, also=model_config, also_skip=MODEL_FLAGS_SKIP)
     train = {f.name for f in fields(TrainConfig)}
     try:
@@ -530,7 +528,7 @@ def eval_batches_for(held_ds, n_batches: int, batch_size: int) -> list[list[int]
 def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, command: str = "",
           policy_cls=model.XSVLA) -> Trainer:
     """Data, policy (fresh, --init, or --resume), optimiser: everything checked before the first step. policy_cls:
-    model.XSVLA, or a study's subclass of it (analysis/z_dropout.py)."""
+    model.XSVLA, or a study's subclass of it."""
     say = print if rank == 0 else (lambda *a, **k: None)
     image_keys = [k.strip() for k in cfg.image_keys.split(",") if k.strip()]
     ds = open_dataset(cfg, image_keys, rank)

@@ -67,8 +67,9 @@ from xsvla.backbone import PAPER_VLM, load_processor, load_vlm
 # ----------------------------------------------------------------------------------------------- config
 PRESETS = {"paper": {},  # each lists only what it changes from XSVLAConfig's defaults (the paper's)
            # the embedded default; chunk 16 with 8 executed (docs/EXPERIMENTS.md: neither 4 nor all 16 beat 8 clearly)
+           # z dropout 0.5: without it z = 0 drifts out of what the decoder saw (docs/EXPERIMENTS.md, the KL probe)
            "tiny": dict(vlm="tiny", num_vlm_layers=4, chunk_size=16, n_action_steps=8, image_size=128,
-                        cvae_layers=2, cvae_ff=1024)}
+                        cvae_layers=2, cvae_ff=1024, z_dropout=0.5)}
 
 
 @dataclass
@@ -92,6 +93,9 @@ class XSVLAConfig:
     cvae_heads: int = 8               # [silent; ACT 8]
     cvae_ff: int = 3200               # CVAE feed-forward width [silent; ACT 3200]
     cvae_dropout: float = 0.1         # App. A.2 names dropout; value [ACT 0.1]
+    z_dropout: float = 0.0            # training only: this fraction of samples gets z = 0, not its posterior draw, so
+                                      # the deployment z = 0 is an input the decoder trains on [not in the paper, 0;
+                                      # classifier-free guidance drops its condition the same way]
     expert_width_ratio: float = 0.75  # expert width / VLM width [SmolVLA 0.75]
     self_attn_every: int = 2          # N: joint self-attention every N-th expert layer [silent; SmolVLA 2]
     num_steps: int = 10               # Euler steps at inference [silent; SmolVLA 10]
@@ -118,6 +122,7 @@ class XSVLAConfig:
                   (c.beta_alpha > 0 and c.beta_beta > 0, "beta_alpha and beta_beta must be > 0"),
                   (0 < c.tau_max <= 1, f"tau_max must be in (0, 1], got {c.tau_max}"),
                   (c.kl_free_nats >= 0, f"kl_free_nats must be >= 0, got {c.kl_free_nats}"),
+                  (0 <= c.z_dropout <= 1, f"z_dropout must be in [0, 1], got {c.z_dropout}"),
                   (c.num_steps >= 1, f"num_steps must be >= 1, got {c.num_steps}")]
         for ok, msg in checks:
             if not ok:
@@ -134,15 +139,8 @@ class XSVLAConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "XSVLAConfig":
-        """The config from a dict (config.json's "xsvla"). Older checkpoints also record the study option z_dropout:
-        at 0 it is dropped; otherwise the checkpoint trained with it and loads only through analysis/z_dropout.py."""
+        """The config from a dict (config.json's "xsvla"); a field it lacks takes its default."""
         names = {f.name for f in fields(cls)}
-        d = dict(d)
-        if "z_dropout" in d and "z_dropout" not in names:
-            if d["z_dropout"] != 0:
-                raise ValueError(f"XSVLAConfig: z_dropout {d['z_dropout']} is a study option, not the paper's model; "
-                                 f"load this checkpoint with analysis/z_dropout.py (python -m analysis.z_dropout)")
-            del d["z_dropout"]
         unknown = set(d) - names
         if unknown:
             raise ValueError(f"XSVLAConfig has no field(s) {sorted(unknown)}")
@@ -433,7 +431,8 @@ class XSVLA(nn.Module):
 
     def latent(self, batch: dict, z_mode: str):
         """z for the prefix -> (z, mu, logvar); None where the policy has no latent (use_latent=False) and mu, logvar
-        None outside "posterior". z_mode: "posterior" (training: z = mu + sigma * eps', the reparameterisation),
+        None outside "posterior". z_mode: "posterior" (training: z = mu + sigma * eps', the reparameterisation; in
+        training mode a fraction cfg.z_dropout of them is 0),
         "zero" (z = 0, the deployment latent) or "prior" (z ~ N(0, I): a diagnostic -- a collapsed decoder trained on
         posterior samples has only seen z with norm near sqrt(latent_dim), never near 0, so "prior" separates that
         typical-set effect from information)."""
@@ -448,6 +447,8 @@ class XSVLA(nn.Module):
             return torch.randn(len(A), self.cfg.latent_dim, device=A.device, dtype=A.dtype), None, None
         mu, logvar = self.cvae(batch["state"], A, batch["action_is_pad"])
         z = mu + (0.5 * logvar).exp() * torch.randn_like(mu)
+        if self.training and self.cfg.z_dropout > 0:  # z dropout: these samples train with the deployment z = 0
+            z = z.masked_fill(torch.rand(len(z), 1, device=z.device) < self.cfg.z_dropout, 0.0)  # (B, Z)
         return z, mu, logvar
 
     def sample_noise(self, n: int, generator: torch.Generator | None = None, device=None) -> torch.Tensor:

@@ -229,6 +229,13 @@ def test_ema_is_what_is_saved_and_evaluated_and_resumes_exactly(dataset, tmp_pat
         run(dataset, tmp_path / "bad.ckpt", "--ema_decay", "1")
 
 
+def test_z_dropout_trains_and_is_recorded(dataset, tmp_path):
+    out = tmp_path / "zdrop.ckpt"
+    run(dataset, out, "--z_dropout", "0.5", "--steps", "2")
+    assert json.loads((out / "config.json").read_text())["xsvla"]["z_dropout"] == 0.5
+    assert model.load_policy(out).cfg.z_dropout == 0.5
+
+
 def test_missing_feature_fails_before_training(dataset, tmp_path):
     out = tmp_path / "x.ckpt"
     with pytest.raises(SystemExit) as e:

@@ -81,6 +81,23 @@ def test_free_nats_floor_the_kl_term_and_stop_its_pull_below(policy):
         M.XSVLAConfig(kl_free_nats=-1.0)
 
 
+def test_z_dropout_feeds_z_zero_in_training_only():
+    torch.manual_seed(0)
+    policy = M.XSVLA(M.XSVLAConfig.preset("tiny", z_dropout=1.0, **SMALL))
+    batch, noise, tau = make_batch(policy), torch.randn(2, policy.cfg.chunk_size, policy.cfg.action_dim), torch.rand(2)
+    flow = lambda mode: policy(batch, eps=noise, tau=tau, z_mode=mode)[1]["flow_loss"]
+    policy.train()
+    dropped, zero = flow("posterior"), flow("zero")
+    assert torch.equal(dropped, zero)  # every sample's z replaced by 0
+    policy.eval()
+    assert not torch.allclose(flow("posterior"), flow("zero"))  # diagnostics keep the posterior z
+    policy.cfg.z_dropout = 0.0
+    policy.train()
+    assert not torch.allclose(flow("posterior"), zero)
+    with pytest.raises(ValueError, match="z_dropout must be in"):
+        M.XSVLAConfig.preset("tiny", z_dropout=1.5)
+
+
 def test_inference_bypasses_cvae_and_uses_z_zero(policy):
     seen = []
     h1 = policy.cvae.register_forward_hook(lambda *a: seen.append("cvae"))
