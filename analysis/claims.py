@@ -70,6 +70,12 @@ CLAIMS = (
      "8,000", "Avg", None),
     ("vanilla_3h", "vanilla_3h_step12000", "the baseline's --budget 3h run, its end (16,000) vs its save at 12,000",
      "Avg", None),
+    # LFM only at --budget 3h with lambda_KL 10 and z dropout 0.5, trained with --ema_decay 0.999: the average it saved
+    # and its trained weights (one run), then against vanilla at the same budget (seed 0 each: one run a side)
+    ("lfm_only_3h_ema", "lfm_only_3h", "the weights' average (--ema_decay 0.999) vs the trained weights, LFM only at "
+     "--budget 3h (lambda_KL 10, z dropout 0.5), one run", "Avg", None),
+    ("lfm_only_3h", "vanilla_3h", "LFM only (lambda_KL 10, z dropout 0.5) vs the baseline, both --budget 3h, one "
+     "seed each", "Avg", ("lfm_only", "vanilla")),
     ("vanilla_3h_eval_random", "vanilla_1h_eval_random", "--budget 3h vs 1h, the baseline, both evaluated on "
      "layouts=random", "Avg", None),
     ("csd_only_random_1h", "vanilla_random_1h", "CSD without LFM, --budget 1h, layouts=random, lr 3e-4", "Avg",
