@@ -445,7 +445,8 @@ class Trainer:
     def held_out_eval(self, policy=None) -> dict:
         """z_diagnostic() on the fixed diagnostic frames (eval_batches_for) of `policy`, by default the one saved
         (the average with --ema_decay, else the trained weights), as it is now."""
-        policy = policy or (self.ema.module if self.ema is not None else self.policy)
+        if policy is None:
+            policy = self.ema.module if self.ema is not None else self.policy
         held_ds, index_lists = self.eval_set
         batches = (to_device(torch.utils.data.default_collate([held_ds[i] for i in idx]), policy, self.device)
                    for idx in index_lists)
