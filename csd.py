@@ -24,8 +24,8 @@ Presets: the fields' defaults are App. A.1 (`paper`). `--preset auto` (default) 
 half of the training samples on App. B's eval prompt (a student with no language pretraining does not carry a
 label from one prompt to another), the curve every 500 steps on 128 + 128 frames. `tiny_1h` is the same with
 12,000 steps. `--smoke`: a few steps in seconds, then save. Why each change: docs/EXPERIMENTS.md. Training runs
-under bf16 autocast on CUDA and for `paper` on a CPU with bf16 matmuls (runtime.use_bf16, shared with lfm.py),
-in fp32 otherwise; the curve runs in fp32.
+under bf16 autocast on CUDA and on a CPU with bf16 matmuls (runtime.use_bf16, shared with lfm.py), in fp32
+otherwise; csd_config.json records which; the curve runs in fp32.
 
 Choices where the paper is silent (the teacher's are in xsvla/teacher.py): the teacher labels only the frames CSD
 uses (training frames at the stride, every held-out frame); the training prompt is "The robot needs to
@@ -131,7 +131,7 @@ class CSDConfig:
     smoke: bool = False  # a few steps with tiny batches (seconds), then save: for tests and quick checks
     seed: int = 0  # sampling, augmentation and init seed
     device: str = "auto"  # auto | cpu | cuda
-    dtype: str = "auto"  # auto | fp32 | bf16 (training autocast); auto = bf16 on cuda and for paper on CPU (runtime.use_bf16)
+    dtype: str = "auto"  # auto | fp32 | bf16 (training autocast); auto = bf16 on cuda and on a CPU with bf16 matmuls
     eval_prompt: str = "paper"  # learning curve: paper (App. B eval prompt) | train (the training prompt)
     eval_batch: int = 8  # generation batch (App. B: 8)
     eval_max_new_tokens: int = 16  # greedy new tokens (App. B: 16)
@@ -358,14 +358,15 @@ def set_trainable(vlm, freeze_vision: bool) -> tuple[int, int]:
 
 
 def save_checkpoint(vlm, processor, out: Path, cfg: CSDConfig, step: int, optimizer=None, log_path=None,
-                    command: str = ""):
+                    command: str = "", precision: str = "fp32"):
     """csd.ckpt/, atomically (runtime.atomic_dir): save_pretrained of the VLM and the processor (Hugging Face layout),
-    csd_config.json, metrics.jsonl and training_state.pt (optimizer + step, for --resume)."""
+    csd_config.json (the config, the step, the command and the precision it trained in), metrics.jsonl and
+    training_state.pt (optimizer + step, for --resume)."""
     with runtime.atomic_dir(out) as tmp:
         vlm.save_pretrained(tmp)
         processor.save_pretrained(tmp)
-        (tmp / "csd_config.json").write_text(json.dumps({**dataclasses.asdict(cfg), "step": step, "command": command},
-                                                         indent=2))
+        config = {**dataclasses.asdict(cfg), "step": step, "command": command, "precision": precision}
+        (tmp / "csd_config.json").write_text(json.dumps(config, indent=2))
         if optimizer is not None:
             torch.save({"step": step, "optimizer": optimizer.state_dict()}, tmp / "training_state.pt")
         if log_path is not None and Path(log_path).exists():
@@ -561,7 +562,8 @@ def train(cfg: CSDConfig, command: str = "") -> Path:
         vlm, device_ids=[device.index] if device.type == "cuda" else None)
     labels = [lab for _, lab in items]
     weights = torch.as_tensor(sampling_weights(labels), dtype=torch.float64)
-    bf16 = runtime.use_bf16(cfg.dtype, device, cfg.preset == "paper")
+    bf16 = runtime.use_bf16(cfg.dtype, device)
+    precision = "bf16" if bf16 else "fp32"
     if rank == 0:
         print(f"csd: {len(items)} training frames {dict(Counter(labels))}, {len(held)} held-out; "
               f"{world} process(es) on {device}, {'bf16 autocast' if bf16 else 'fp32'}")
@@ -594,10 +596,10 @@ def train(cfg: CSDConfig, command: str = "") -> Path:
                                    train_acc=f"{100 * point['train_micro']:.0f}%")
                     bar.set_postfix(postfix)
                 if rank == 0 and (done % cfg.save_every == 0 or done == stop):
-                    save_checkpoint(vlm, processor, out, cfg, done, opt, log_path, command)
+                    save_checkpoint(vlm, processor, out, cfg, done, opt, log_path, command, precision)
         except KeyboardInterrupt:  # Ctrl-C / SIGTERM: keep every finished step, then stop
             if rank == 0 and done > start:
-                save_checkpoint(vlm, processor, out, cfg, done, opt, log_path, command)
+                save_checkpoint(vlm, processor, out, cfg, done, opt, log_path, command, precision)
             raise SystemExit(f"csd: interrupted after step {done}; saved to {out} (continue with --resume)")
     if world > 1:
         torch.distributed.barrier()

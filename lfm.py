@@ -32,9 +32,9 @@ Choices where the paper is silent (named, with their source):
   latent is bistable at 3e-3 and may leak the chunk through z; from 1e-2 up it is empty by step 500,
   and the tiny preset's z dropout (model.XSVLAConfig.z_dropout, not in the paper) keeps z = 0 an input
   the decoder trains on.
-- bf16 autocast: on CUDA, and on CPU for the paper geometry where the CPU has AMX or AVX-512
-  BF16 (runtime.cpu_bf16_matmul); the tiny preset trains in fp32 on CPU, where bf16 is slower at
-  its size (--dtype to force; the rule is runtime.use_bf16, which csd.py shares).
+- bf16 autocast on CUDA and on a CPU with AMX or AVX-512 BF16 (runtime.cpu_bf16_matmul), fp32
+  elsewhere, where bf16 would be converted and is slower (--dtype to force; the rule is
+  runtime.use_bf16, which csd.py shares; the checkpoint records the precision it trained in).
 - the tiny preset keeps the paper's ratio of KL warmup to training length (10k / 160k = 1/16)
   and says so at start.
 - held-out diagnostics use the last `holdout_frac` of the episodes (data.split_episodes); the
@@ -132,7 +132,7 @@ class TrainConfig:
     threads: int = 0  # torch threads per training process on CPU; 0 = cores / processes - workers, at least 1
     seed: int = 0  # data order and model noise
     device: str = "auto"  # auto (cuda if available) | cpu | cuda
-    dtype: str = "auto"  # auto | fp32 | bf16 (autocast); auto = bf16 on cuda and for paper on CPU, fp32 for tiny on CPU
+    dtype: str = "auto"  # auto | fp32 | bf16 (autocast); auto = bf16 on cuda and on a CPU with bf16 matmuls
     resume: bool = False  # continue from the checkpoint in --out (same data order)
     smoke: bool = False  # a few steps with tiny batches (seconds), for tests and quick checks
     diagnose: bool = False  # no training: the held-out z diagnostic of --out's checkpoint, printed as one JSON line
@@ -433,7 +433,7 @@ class Trainer:
     def save(self):
         if self.rank == 0:
             run = {"world_size": self.world, "data_layouts": record.recorded_layouts(self.train_ds.ds.info),
-                   **self.commands}
+                   "precision": "bf16" if self.bf16 else "fp32", **self.commands}
             saved, extra = self.policy, None
             if self.ema is not None:  # the average is the policy; the raw weights go on training after a resume
                 saved, extra = self.ema.module, {"weights": self.policy.state_dict(), "ema_decay": self.cfg.ema_decay,
@@ -568,7 +568,7 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, comm
     optimizer = make_optimizer(policy, cfg)
     if state is not None:
         optimizer.load_state_dict(state["optimizer"])
-    bf16 = runtime.use_bf16(cfg.dtype, device, cfg.preset == "paper")
+    bf16 = runtime.use_bf16(cfg.dtype, device)
     say(f"dataset {ds.root}: {ds.num_episodes} episodes, {len(ds)} frames; train {len(train_eps)} episodes "
         f"({len(train_ds)} frames), held out {len(held_eps)} episodes ({len(held_ds) if held_eps else 0} frames)")
     say(f"policy: {param_counts(policy)}; use_latent={mcfg.use_latent}; chunk {mcfg.chunk_size}; "

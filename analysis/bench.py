@@ -245,7 +245,7 @@ def largest_batch(fits, max_batch: int) -> tuple[int, bool]:
 
 def train_memory(policy, bc: BenchConfig, device) -> dict:
     """The train step at batch 1 and at the largest batch that fits, with peak memory (see the module docstring)."""
-    bf16 = runtime.use_bf16("auto", device, bc.preset == "paper")
+    bf16 = runtime.use_bf16("auto", device)
     precision = "bf16" if bf16 else "fp32"
     out = {"precision": precision, "measure": memory_note(device)}
     out["batch_1"] = train_step_at(policy, 1, precision, bc.repeats, device)

@@ -317,17 +317,17 @@ def test_two_steps_then_resume_matches_four_straight(tiny_ds, trained, tmp_path)
 
 def test_dtype_picks_the_autocast_and_bf16_trains_on_cpu(tiny_ds, trained, tmp_path, capsys, monkeypatch):
     cpu = torch.device("cpu")
-    assert not runtime.use_bf16("auto", cpu, paper_scale=False)
-    assert runtime.use_bf16("auto", cpu, paper_scale=True) == runtime.cpu_bf16_matmul()  # AMX / AVX-512 BF16 only
+    assert runtime.use_bf16("auto", cpu) == runtime.cpu_bf16_matmul()  # AMX / AVX-512 BF16 only
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
-    assert runtime.cpu_bf16_matmul() and runtime.use_bf16("auto", cpu, paper_scale=True)
+    assert runtime.cpu_bf16_matmul() and runtime.use_bf16("auto", cpu)
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
     monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
-    assert not runtime.use_bf16("auto", cpu, paper_scale=True)  # an AVX2-only CPU: bf16 would be converted, fp32
-    assert runtime.use_bf16("bf16", cpu, False) and not runtime.use_bf16("fp32", cpu, True)
+    assert not runtime.use_bf16("auto", cpu)  # an AVX2-only CPU: bf16 would be converted, fp32
+    assert runtime.use_bf16("bf16", cpu) and not runtime.use_bf16("fp32", cpu)
     capsys.readouterr()
     csd.main(_flags(tiny_ds, tmp_path / "bf16.ckpt", 4, "--dtype", "bf16"))
     assert "bf16 autocast" in capsys.readouterr().out
+    assert json.loads((tmp_path / "bf16.ckpt" / "csd_config.json").read_text())["precision"] == "bf16"
     fp32, bf16 = _losses(trained), _losses(tmp_path / "bf16.ckpt")
     assert len(bf16) == 4 and all(np.isfinite(bf16))
     assert bf16 != fp32  # the autocast was on: bf16 rounding changes the losses ...

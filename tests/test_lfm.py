@@ -139,6 +139,8 @@ def test_no_latent_loss_is_the_flow_loss(dataset, tmp_path):
     out = tmp_path / "fm.ckpt"
     run(dataset, out, "--no_latent", "--steps", "2")
     assert model.XSVLA.from_pretrained(str(out)).cfg.use_latent is False
+    auto = "bf16" if runtime.use_bf16("auto", torch.device("cpu")) else "fp32"  # this CPU's rule, recorded
+    assert json.loads((out / "config.json").read_text())["train_config"]["precision"] == auto
     for m in train_lines(out):
         assert m["kl"] == 0.0 and m["loss"] == m["flow_loss"]
 

@@ -138,15 +138,16 @@ def cpu_bf16_matmul() -> bool:
     return any(getattr(torch.cpu, name, lambda: False)() for name in probes)
 
 
-def use_bf16(dtype: str, device: torch.device, paper_scale: bool) -> bool:
-    """--dtype auto | fp32 | bf16 (autocast) for lfm.py and csd.py. auto: bf16 on CUDA where supported, and on CPU
-    for the paper geometry where the CPU has bf16 matmuls (AMX: about 3.5x fp32 there, analysis/bench.py); fp32 for
-    the tiny models on CPU, where bf16 measured about 2x slower for lfm.py's policy (docs/MEASUREMENTS.md)."""
+def use_bf16(dtype: str, device: torch.device) -> bool:
+    """--dtype auto | fp32 | bf16 (autocast) for lfm.py and csd.py. auto: bf16 on CUDA where supported, and on a
+    CPU with bf16 matmuls (cpu_bf16_matmul), at either scale: the paper geometry's step about 3.5x fp32 with AMX, the
+    tiny policy's lfm.py loop 1.2x and the tiny CSD step 1.3-1.6x with AVX-512 BF16, at the same held-out loss
+    (docs/MEASUREMENTS.md). fp32 elsewhere: on an AVX2-only CPU bf16 is converted, and was about 2x slower."""
     if dtype != "auto":
         return dtype == "bf16"
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
-    return paper_scale and cpu_bf16_matmul()
+    return cpu_bf16_matmul()
 
 
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
