@@ -127,17 +127,21 @@ class ChunkDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.indices)
 
-    def __getitem__(self, j: int) -> dict:
-        i = int(self.indices[j])
+    def state_and_chunk(self, i: int) -> dict:
+        """Frame i -> its normalised state, the normalised action chunk from i and the chunk's pad mask."""
         steps = np.arange(i, i + self.chunk_size)
         is_pad = steps >= self._end[i]
         actions = self._action[np.minimum(steps, self._end[i] - 1)]  # (chunk, action_dim)
+        return {"state": torch.from_numpy(self.normalizer.normalize(self.state_key, self._state[i])),
+                "actions": torch.from_numpy(self.normalizer.normalize(self.action_key, actions)),
+                "action_is_pad": torch.from_numpy(is_pad)}
+
+    def __getitem__(self, j: int) -> dict:
+        i = int(self.indices[j])
         imgs = np.stack([resize_image(self.ds.image(k, i), self.image_size) for k in self.image_keys])  # (n_cam, S, S, 3)
         imgs = np.ascontiguousarray(imgs.transpose(0, 3, 1, 2), dtype=np.float32) * np.float32(1 / 255)
         return {"images": torch.from_numpy(imgs),  # (n_cam, 3, S, S) in [0, 1]
-                "state": torch.from_numpy(self.normalizer.normalize(self.state_key, self._state[i])),
-                "actions": torch.from_numpy(self.normalizer.normalize(self.action_key, actions)),
-                "action_is_pad": torch.from_numpy(is_pad),
+                **self.state_and_chunk(i),
                 "task": self.ds.tasks[int(self.ds._task_index[i])],
                 "episode_index": int(self.ds.column("episode_index")[i]),
                 "frame_index": int(self.ds.column("frame_index")[i])}

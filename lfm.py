@@ -177,11 +177,11 @@ class TrainConfig:
 MODEL_FLAGS_SKIP = {"use_latent", "state_dim", "action_dim", "num_cameras"}  # set from --no_latent and the dataset
 
 
-def parse_args(argv=None, model_config=model.XSVLAConfig) -> tuple[TrainConfig, dict]:
-    """Flat flags from TrainConfig and from model_config (model.XSVLAConfig, or a study's subclass) -> (the resolved
-    TrainConfig, the model flags given). The preset, budget and --smoke fill what the command line did not give,
-    and say what they change; model flags default to the model preset's values."""
-    cfg, given = runtime.parse(TrainConfig, argv, doc=__doc__, also=model_config, also_skip=MODEL_FLAGS_SKIP)
+def parse_args(argv=None) -> tuple[TrainConfig, dict]:
+    """Flat flags from TrainConfig and from model.XSVLAConfig -> (the resolved TrainConfig, the model flags given).
+    The preset, budget and --smoke fill what the command line did not give, and say what they change; model flags
+    default to the model preset's values."""
+    cfg, given = runtime.parse(TrainConfig, argv, doc=__doc__, also=model.XSVLAConfig, also_skip=MODEL_FLAGS_SKIP)
     train = {f.name for f in fields(TrainConfig)}
     try:
         cfg = cfg.resolved({k for k in given if k in train}, print if int(os.environ.get("RANK", "0")) == 0 else None)
@@ -232,13 +232,11 @@ def open_dataset(cfg: TrainConfig, image_keys: list[str], rank: int) -> lerobot.
 
 
 def check_stats(stats: dict, mcfg, state_key: str, action_key: str, where: str):
-    """Stats must exist for state and action and have the model's dims."""
-    for key, dim in ((state_key, mcfg.state_dim), (action_key, mcfg.action_dim)):
-        if key not in (stats or {}):
-            raise SystemExit(f"lfm.py: {where}: no normalisation stats for '{key}' (have: {sorted(stats or {})})")
-        got = int(np.asarray(stats[key]["mean"]).size)
-        if got != dim:
-            raise SystemExit(f"lfm.py: {where}: stats for '{key}' have {got} dims, the model expects {dim}")
+    """model.check_stats (stats for state and action, with the model's dims) as a one-line error."""
+    try:
+        model.check_stats(stats, mcfg, state_key, action_key)
+    except ValueError as e:
+        raise SystemExit(f"lfm.py: {where}: {e}") from None
 
 
 def to_device(items: dict, policy, device) -> dict:
@@ -267,8 +265,8 @@ def check_init(init: str):
                          f"'smolvlm' (a csd.ckpt/ written by csd.py){hint}")
 
 
-def build_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], stats: dict, policy_cls=model.XSVLA):
-    """policy_cls (XSVLA) for this dataset's dims; --init loads the VLM from the stage-1 checkpoint and reports the
+def build_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], stats: dict):
+    """The XSVLA policy for this dataset's dims; --init loads the VLM from the stage-1 checkpoint and reports the
     transfer (App. A.1: theta_VLM(0) <- theta_CSD; the checkpoint's geometry and tokenizer, so no hub download)."""
     dims = dict(state_dim=ds.dim(cfg.state_key), action_dim=ds.dim(cfg.action_key),
                 num_cameras=len(image_keys), use_latent=not cfg.no_latent)
@@ -280,10 +278,10 @@ def build_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], s
         if fill:
             print(f"model preset {cfg.preset}: " + ", ".join(f"{k} {getattr(model.XSVLAConfig, k)} -> {v}"
                                                             for k, v in fill.items()))
-        mcfg = policy_cls.config_class.preset(cfg.preset, **({"vlm": init} if init else {}), **overrides, **dims)
+        mcfg = model.XSVLAConfig.preset(cfg.preset, **({"vlm": init} if init else {}), **overrides, **dims)
         check_stats(stats, mcfg, cfg.state_key, cfg.action_key, f"dataset {ds.root}")
         torch.manual_seed(cfg.seed)  # the random parts (tiny VLM, expert, CVAE) start the same for a seed
-        policy = policy_cls(mcfg)
+        policy = model.XSVLA(mcfg)
         if init:
             print(model.format_transfer_report(model.load_csd_backbone(policy, init), init))
     except (TypeError, ValueError, OSError) as e:
@@ -302,14 +300,14 @@ def save_checkpoint(out: Path, policy, optimizer, step: int, train_config: dict,
             shutil.copyfile(metrics_path, tmp / "metrics.jsonl")
 
 
-def load_for_resume(out: Path, device, policy_cls=model.XSVLA):
+def load_for_resume(out: Path, device):
     """(policy, training state) from out/ (or the previous copy if a save was cut between its renames)."""
     old = out.with_name(f".{out.name}.old")
     ckpt = out if (out / TRAIN_STATE).exists() else old if (old / TRAIN_STATE).exists() else None
     if ckpt is None:
         raise SystemExit(f"lfm.py: --resume: no training checkpoint in {out} (no {TRAIN_STATE}); "
                          f"start without --resume")
-    policy = model.load_policy(ckpt, device, policy_cls=policy_cls)
+    policy = model.load_policy(ckpt, device)
     state = torch.load(ckpt / TRAIN_STATE, map_location=device, weights_only=True)
     return policy, state
 
@@ -360,154 +358,166 @@ class NonFiniteLoss(Exception):
     pass
 
 
-class Trainer:
-    """One visible training loop; rank 0 logs and writes, every rank trains its shard."""
+@dataclass
+class Run:
+    """What setup() checked and built before the first step."""
+    policy: model.XSVLA
+    optimizer: torch.optim.Optimizer
+    ema: torch.optim.swa_utils.AveragedModel | None  # make_ema, with --ema_decay: what is saved and evaluated
+    train_ds: data.ChunkDataset
+    eval_set: tuple  # (held-out ChunkDataset, its fixed diagnostic frames: eval_batches_for)
+    start: int  # the step to start from (> 0 on --resume)
+    device: torch.device
+    bf16: bool
+    commands: dict  # this run's command line and the stage-1 run's (--init), saved with each checkpoint
 
-    def __init__(self, cfg, policy, optimizer, train_ds, eval_set, device, rank, world, start, bf16, commands=None,
-                 ema=None):
-        self.cfg, self.policy, self.opt, self.train_ds = cfg, policy, optimizer, train_ds
-        self.ema = ema  # AveragedModel (make_ema) when --ema_decay > 0: what is saved and evaluated
-        self.commands = commands or {}  # this run's command line and the stage-1 run's (--init), saved with each step
-        self.eval_set, self.device, self.rank, self.world, self.step = eval_set, device, rank, world, start
-        self.bf16 = bf16
-        self.net = policy
-        if world > 1:
-            ids = [device.index] if device.type == "cuda" else None
-            self.net = torch.nn.parallel.DistributedDataParallel(policy, device_ids=ids, find_unused_parameters=True)
-        self.params = [p for p in policy.parameters() if p.requires_grad]
-        self.out = Path(cfg.out)
-        self.metrics_path = Path(cfg.metrics) if cfg.metrics else self.out.with_name(self.out.name + ".metrics.jsonl")
-        self.last_saved = start if cfg.resume else None
-        self.totals = {"time": 0.0, "wait": 0.0, "samples": 0}
+    @property
+    def saved(self):
+        """The policy a checkpoint holds: the average of the weights with --ema_decay, else the trained weights."""
+        return self.ema.module if self.ema is not None else self.policy
 
     def autocast(self):
         return torch.autocast(self.device.type, dtype=torch.bfloat16) if self.bf16 else contextlib.nullcontext()
 
-    def open_metrics(self):
-        """Fresh run: empty file. Resume: keep the lines up to the resumed step (drop any written after it)."""
-        if self.rank != 0:
-            return None
-        self.metrics_path.parent.mkdir(parents=True, exist_ok=True)
-        keep = []
-        if self.cfg.resume and self.metrics_path.exists():
-            keep = [l for l in self.metrics_path.read_text().splitlines() if l.strip() and json.loads(l)["step"] <= self.step]
-        self.metrics_path.write_text("".join(l + "\n" for l in keep))
-        return self.metrics_path.open("a")
 
-    def log(self, fh, record: dict):
+def metrics_path(cfg: TrainConfig) -> Path:
+    out = Path(cfg.out)
+    return Path(cfg.metrics) if cfg.metrics else out.with_name(out.name + ".metrics.jsonl")
+
+
+def open_metrics(path: Path, resume: bool, step: int):
+    """Fresh run: an empty file. Resume: the lines up to the resumed step kept, any written after it dropped."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    keep = []
+    if resume and path.exists():
+        keep = [l for l in path.read_text().splitlines() if l.strip() and json.loads(l)["step"] <= step]
+    path.write_text("".join(l + "\n" for l in keep))
+    return path.open("a")
+
+
+def save(cfg: TrainConfig, run: Run, step: int, world: int):
+    """The checkpoint of `step` into --out (rank 0 calls it): the saved policy, the optimiser, and with
+    --ema_decay the trained weights, so that --resume goes on training them."""
+    info = {"world_size": world, "data_layouts": record.recorded_layouts(run.train_ds.ds.info),
+            "precision": "bf16" if run.bf16 else "fp32", **run.commands}
+    extra = None if run.ema is None else {"weights": run.policy.state_dict(), "ema_decay": cfg.ema_decay,
+                                          "ema_updates": int(run.ema.n_averaged)}
+    save_checkpoint(Path(cfg.out), run.saved, run.optimizer, step, dataclasses.asdict(cfg) | info, metrics_path(cfg),
+                    extra)
+
+
+def held_out_eval(run: Run, policy=None) -> dict:
+    """z_diagnostic() on the fixed diagnostic frames of `policy` (by default the saved one), as it is now."""
+    policy = run.saved if policy is None else policy
+    held_ds, index_lists = run.eval_set
+    batches = (to_device(torch.utils.data.default_collate([held_ds[i] for i in idx]), policy, run.device)
+               for idx in index_lists)
+    return z_diagnostic(policy, batches, len(index_lists), seed=12345, autocast=run.autocast)
+
+
+def log_eval(cfg: TrainConfig, run: Run, step: int, fh, bar):
+    """The held-out diagnostic as a metrics line and a progress-bar line (with --ema_decay, of both weights)."""
+    ev = held_out_eval(run)
+    split = "heldout" if cfg.holdout_frac > 0 else "train"
+    raw = {} if run.ema is None else {f"eval_raw_{k}": v for k, v in held_out_eval(run, run.policy).items()}
+    write_line(fh, {"step": step, "eval_split": split, **{f"eval_{k}": v for k, v in ev.items()}, **raw})
+    bar.write(f"step {step} eval ({split}): flow z {ev['flow_loss_z']:.4f}  z=0 {ev['flow_loss_z0']:.4f}  "
+              f"gap {100 * ev['z0_gap']:+.1f}% (prior z {100 * ev['zprior_gap']:+.1f}%)  kl {ev['kl']:.3f}  "
+              f"action mse z=0 {ev['action_mse_z0']:.4f}")
+
+
+def write_line(fh, record: dict):
+    if fh is not None:
+        fh.write(json.dumps(record) + "\n")
+        fh.flush()
+
+
+def train(cfg: TrainConfig, run: Run, stop: int, rank: int, world: int) -> dict:
+    """The loop, from run.start to `stop`: each step L = lambda_FM * L_FM + lambda_KL(step) * L_KL (XSVLA.forward) on
+    one batch and a clipped AdamW update; the held-out diagnostic every eval_every steps, a checkpoint every
+    save_every and at the end; Ctrl-C or SIGTERM saves the finished steps first. Rank 0 logs and writes; every rank
+    trains its slice of the batch. -> {"step", "time", "wait", "samples"} (seconds in steps, in data, frames)."""
+    policy, opt, device = run.policy, run.optimizer, run.device
+    net = policy if world == 1 else torch.nn.parallel.DistributedDataParallel(
+        policy, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    sampler = runtime.StepBatchSampler(len(run.train_ds), cfg.batch_size, cfg.seed, run.start, stop, rank, world)
+    loader = iter(runtime.make_loader(run.train_ds, sampler, cfg.num_workers, device))
+    fh = open_metrics(metrics_path(cfg), cfg.resume, run.start) if rank == 0 else None
+    bar = tqdm(total=stop, initial=run.start, desc="lfm", unit="step", disable=rank != 0, dynamic_ncols=True)
+    step, last_saved = run.start, (run.start if cfg.resume else None)
+    totals = {"time": 0.0, "wait": 0.0, "samples": 0}
+    policy.train()
+    try:
+        while step < stop:
+            # the batch; this step's learning rate and lambda_KL (App. A.2)
+            t0 = time.perf_counter()
+            items = next(loader)
+            wait = time.perf_counter() - t0
+            batch = to_device(items, policy, device)
+            lr = runtime.lr_at(step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.steps)
+            klw = kl_weight_at(step, cfg.kl_weight, cfg.kl_warmup_steps)
+            for g in opt.param_groups:
+                g["lr"] = lr
+            # forward (tau, eps, z and any augmentation drawn from this step's seed), backward, clipped update
+            torch.manual_seed(runtime.step_seed(cfg.seed, step, rank))
+            batch["images"] = augment.random_shift(batch["images"], cfg.random_shift)
+            with run.autocast():
+                loss, m = net(batch, kl_weight=klw, flow_samples=cfg.flow_samples)
+            vals = torch.stack([loss.detach().float(), m["flow_loss"].detach().float(),
+                                m["kl"].detach().float() if "kl" in m else torch.zeros((), device=loss.device)])
+            if world > 1:
+                dist.all_reduce(vals)
+                vals = vals / world
+            if not torch.isfinite(vals).all():
+                raise NonFiniteLoss(f"loss {vals[0].item()} (flow {vals[1].item()}, kl {vals[2].item()})")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            if not torch.isfinite(gnorm):
+                raise NonFiniteLoss(f"grad norm {gnorm.item()} (loss {vals[0].item()})")
+            opt.step()
+            if run.ema is not None:
+                run.ema.update_parameters(policy)
+            step += 1
+            # log
+            dt, n = time.perf_counter() - t0, cfg.batch_size * world
+            totals = {"time": totals["time"] + dt, "wait": totals["wait"] + wait, "samples": totals["samples"] + n}
+            loss_v, flow_v, kl_v = vals.tolist()
+            write_line(fh, {"step": step, "loss": loss_v, "flow_loss": flow_v, "kl": kl_v, "kl_weight": klw, "lr": lr,
+                            "grad_norm": float(gnorm), "samples_per_s": n / dt, "data_wait_frac": wait / dt})
+            bar.update(1)
+            latent = {} if cfg.no_latent else dict(kl=f"{kl_v:.3f}", klw=f"{klw:.2g}")
+            bar.set_postfix(loss=f"{loss_v:.4f}", flow=f"{flow_v:.4f}", **latent, lr=f"{lr:.2g}",
+                            gn=f"{float(gnorm):.2f}", sps=f"{n / dt:.1f}", wait=f"{wait / dt:.0%}")
+            # evaluate and save
+            if rank == 0 and run.eval_set[1] and (step % cfg.eval_every == 0 or step == stop):
+                log_eval(cfg, run, step, fh, bar)
+            if step % cfg.save_every == 0 and step != stop:
+                if rank == 0:
+                    save(cfg, run, step, world)
+                last_saved = step
+        if rank == 0:
+            save(cfg, run, step, world)
+    except KeyboardInterrupt:
+        bar.write(f"interrupted at step {step}: saving {cfg.out} before exiting")
+        if rank == 0:
+            save(cfg, run, step, world)
+        raise SystemExit(130)
+    except NonFiniteLoss as e:
+        kept = f"the last good checkpoint is {cfg.out} (step {last_saved})" if last_saved is not None \
+            else "no checkpoint was written by this run"
+        raise SystemExit(f"lfm.py: non-finite value at step {step + 1}: {e}; stopped without saving; {kept}") from None
+    finally:
+        bar.close()
         if fh is not None:
-            fh.write(json.dumps(record) + "\n")
-            fh.flush()
-
-    def train_step(self, items) -> dict:
-        cfg, step = self.cfg, self.step
-        batch = to_device(items, self.policy, self.device)
-        lr = runtime.lr_at(step, cfg.lr, cfg.min_lr, cfg.warmup_steps, cfg.steps)
-        klw = kl_weight_at(step, cfg.kl_weight, cfg.kl_warmup_steps)
-        for g in self.opt.param_groups:
-            g["lr"] = lr
-        torch.manual_seed(runtime.step_seed(cfg.seed, step, self.rank))
-        batch["images"] = augment.random_shift(batch["images"], cfg.random_shift)
-        with self.autocast():
-            loss, m = self.net(batch, kl_weight=klw, flow_samples=self.cfg.flow_samples)
-        vals = torch.stack([loss.detach().float(), m["flow_loss"].detach().float(),
-                            m["kl"].detach().float() if "kl" in m else torch.zeros((), device=loss.device)])
-        if self.world > 1:
-            dist.all_reduce(vals)
-            vals = vals / self.world
-        if not torch.isfinite(vals).all():
-            raise NonFiniteLoss(f"loss {vals[0].item()} (flow {vals[1].item()}, kl {vals[2].item()})")
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        gnorm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
-        if not torch.isfinite(gnorm):
-            raise NonFiniteLoss(f"grad norm {gnorm.item()} (loss {vals[0].item()})")
-        self.opt.step()
-        if self.ema is not None:
-            self.ema.update_parameters(self.policy)
-        self.step += 1
-        loss_v, flow_v, kl_v = vals.tolist()
-        return {"step": self.step, "loss": loss_v, "flow_loss": flow_v, "kl": kl_v, "kl_weight": klw, "lr": lr,
-                "grad_norm": float(gnorm)}
-
-    def save(self):
-        if self.rank == 0:
-            run = {"world_size": self.world, "data_layouts": record.recorded_layouts(self.train_ds.ds.info),
-                   "precision": "bf16" if self.bf16 else "fp32", **self.commands}
-            saved, extra = self.policy, None
-            if self.ema is not None:  # the average is the policy; the raw weights go on training after a resume
-                saved, extra = self.ema.module, {"weights": self.policy.state_dict(), "ema_decay": self.cfg.ema_decay,
-                                                 "ema_updates": int(self.ema.n_averaged)}
-            save_checkpoint(self.out, saved, self.opt, self.step, dataclasses.asdict(self.cfg) | run,
-                            self.metrics_path, extra)
-        self.last_saved = self.step
-
-    def held_out_eval(self, policy=None) -> dict:
-        """z_diagnostic() on the fixed diagnostic frames (eval_batches_for) of `policy`, by default the one saved
-        (the average with --ema_decay, else the trained weights), as it is now."""
-        if policy is None:
-            policy = self.ema.module if self.ema is not None else self.policy
-        held_ds, index_lists = self.eval_set
-        batches = (to_device(torch.utils.data.default_collate([held_ds[i] for i in idx]), policy, self.device)
-                   for idx in index_lists)
-        return z_diagnostic(policy, batches, len(index_lists), seed=12345, autocast=self.autocast)
-
-    def run_eval(self, fh, bar):
-        if self.rank != 0 or not self.eval_set[1]:
-            return
-        ev = self.held_out_eval()
-        split = "heldout" if self.cfg.holdout_frac > 0 else "train"
-        raw = {} if self.ema is None else {f"eval_raw_{k}": v for k, v in self.held_out_eval(self.policy).items()}
-        self.log(fh, {"step": self.step, "eval_split": split, **{f"eval_{k}": v for k, v in ev.items()}, **raw})
-        bar.write(f"step {self.step} eval ({split}): flow z {ev['flow_loss_z']:.4f}  z=0 {ev['flow_loss_z0']:.4f}  "
-                  f"gap {100 * ev['z0_gap']:+.1f}% (prior z {100 * ev['zprior_gap']:+.1f}%)  kl {ev['kl']:.3f}  action mse z=0 {ev['action_mse_z0']:.4f}")
-
-    def run(self, stop: int):
-        cfg = self.cfg
-        sampler = runtime.StepBatchSampler(len(self.train_ds), cfg.batch_size, cfg.seed, self.step, stop, self.rank, self.world)
-        loader = iter(runtime.make_loader(self.train_ds, sampler, cfg.num_workers, self.device))
-        fh = self.open_metrics()
-        bar = tqdm(total=stop, initial=self.step, desc="lfm", unit="step", disable=self.rank != 0, dynamic_ncols=True)
-        self.policy.train()
-        try:
-            while self.step < stop:
-                t0 = time.perf_counter()
-                items = next(loader)
-                t1 = time.perf_counter()
-                rec = self.train_step(items)
-                dt, wait = time.perf_counter() - t0, t1 - t0
-                n = cfg.batch_size * self.world
-                self.totals = {"time": self.totals["time"] + dt, "wait": self.totals["wait"] + wait,
-                               "samples": self.totals["samples"] + n}
-                rec.update(samples_per_s=n / dt, data_wait_frac=wait / dt)
-                self.log(fh, rec)
-                bar.update(1)
-                latent = {} if cfg.no_latent else dict(kl=f"{rec['kl']:.3f}", klw=f"{rec['kl_weight']:.2g}")
-                bar.set_postfix(loss=f"{rec['loss']:.4f}", flow=f"{rec['flow_loss']:.4f}", **latent,
-                                lr=f"{rec['lr']:.2g}", gn=f"{rec['grad_norm']:.2f}",
-                                sps=f"{rec['samples_per_s']:.1f}", wait=f"{rec['data_wait_frac']:.0%}")
-                if self.step % cfg.eval_every == 0 or self.step == stop:
-                    self.run_eval(fh, bar)
-                if self.step % cfg.save_every == 0 and self.step != stop:
-                    self.save()
-            self.save()
-        except KeyboardInterrupt:
-            bar.write(f"interrupted at step {self.step}: saving {self.out} before exiting")
-            self.save()
-            raise SystemExit(130)
-        except NonFiniteLoss as e:
-            kept = f"the last good checkpoint is {self.out} (step {self.last_saved})" if self.last_saved is not None \
-                else "no checkpoint was written by this run"
-            raise SystemExit(f"lfm.py: non-finite value at step {self.step + 1}: {e}; stopped without saving; {kept}") from None
-        finally:
-            bar.close()
-            if fh is not None:
-                fh.close()
+            fh.close()
+    return {"step": step, **totals}
 
 
-def resume_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], device, policy_cls=model.XSVLA):
+def resume_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], device):
     """The checkpoint in --out and its training state, checked against this run's data and flags."""
-    policy, state = load_for_resume(Path(cfg.out), device, policy_cls)
+    policy, state = load_for_resume(Path(cfg.out), device)
     where = f"--resume {cfg.out}"
     check_stats(policy.stats, policy.cfg, cfg.state_key, cfg.action_key, where)
     want = {"use_latent": not cfg.no_latent, "num_cameras": len(image_keys),
@@ -526,17 +536,15 @@ def eval_batches_for(held_ds, n_batches: int, batch_size: int) -> list[list[int]
     return [idx[i:i + batch_size] for i in range(0, n, batch_size)]
 
 
-def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, command: str = "",
-          policy_cls=model.XSVLA) -> Trainer:
-    """Data, policy (fresh, --init, or --resume), optimiser: everything checked before the first step. policy_cls:
-    model.XSVLA, or a study's subclass of it."""
+def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, command: str = "") -> Run:
+    """Data, policy (fresh, --init, or --resume), optimiser: everything checked before the first step."""
     say = print if rank == 0 else (lambda *a, **k: None)
     image_keys = [k.strip() for k in cfg.image_keys.split(",") if k.strip()]
     ds = open_dataset(cfg, image_keys, rank)
     train_eps, held_eps = data.split_episodes(ds.num_episodes, cfg.holdout_frac)
     start, state = 0, None
     if cfg.resume:
-        policy, state = resume_policy(cfg, overrides, ds, image_keys, device, policy_cls)
+        policy, state = resume_policy(cfg, overrides, ds, image_keys, device)
         start = int(state["step"])
         say(f"resuming {cfg.out} at step {start}" + (f" (model flags {sorted(overrides)} ignored: the checkpoint's "
                                                     f"config is used)" if overrides else ""))
@@ -547,7 +555,7 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, comm
             dist.broadcast_object_list(holder, src=0)
             stats = holder[0]
         with contextlib.redirect_stdout(sys.stdout if rank == 0 else open(os.devnull, "w")):
-            policy = build_policy(cfg, overrides, ds, image_keys, stats, policy_cls)
+            policy = build_policy(cfg, overrides, ds, image_keys, stats)
     policy.to(device)
     mcfg = policy.cfg
     make = lambda eps: data.ChunkDataset(ds, mcfg.chunk_size, image_keys, cfg.state_key, cfg.action_key, eps,
@@ -581,42 +589,41 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, comm
     init_cfg = Path(cfg.init) / "csd_config.json"
     commands = {"command": command, "init_command": json.loads(init_cfg.read_text()).get("command", "")
                 if cfg.init.lower() != "none" and init_cfg.is_file() else ""}
-    return Trainer(cfg, policy, optimizer, train_ds, eval_set, device, rank, world, start, bf16, commands, ema)
+    return Run(policy, optimizer, ema, train_ds, eval_set, start, device, bf16, commands)
 
 
-def diagnose(cfg: TrainConfig, overrides: dict, policy_cls=model.XSVLA) -> dict:
+def diagnose(cfg: TrainConfig, overrides: dict) -> dict:
     """`--diagnose`: z_diagnostic() for an existing checkpoint, on the run's held-out frames."""
     if not (Path(cfg.out) / TRAIN_STATE).is_file():
         raise SystemExit(f"--diagnose: {cfg.out} is not an lfm.py checkpoint (no {TRAIN_STATE}); pass it with --out")
-    trainer = setup(cfg, overrides, 0, 1, runtime.resolve_device(cfg.device), policy_cls=policy_cls)
-    res = {"checkpoint": cfg.out, "step": trainer.step, "split": "heldout" if cfg.holdout_frac > 0 else "train",
-           "frames": sum(len(i) for i in trainer.eval_set[1]), **trainer.held_out_eval()}
+    run = setup(cfg, overrides, 0, 1, runtime.resolve_device(cfg.device))
+    res = {"checkpoint": cfg.out, "step": run.start, "split": "heldout" if cfg.holdout_frac > 0 else "train",
+           "frames": sum(len(i) for i in run.eval_set[1]), **held_out_eval(run)}
     print(json.dumps(res))
     return res
 
 
-def main(argv=None, policy_cls=model.XSVLA, prog: str = "lfm.py"):
-    """Stage 2 as the flags say. policy_cls: the policy class trained (a study's subclass of model.XSVLA brings its
-    config's flags); prog: the script named in the command saved with the checkpoint."""
-    cfg, overrides = parse_args(argv, policy_cls.config_class)
+def main(argv=None):
+    """Stage 2 as the flags say; the command line is saved with the checkpoint."""
+    cfg, overrides = parse_args(argv)
     if cfg.diagnose:
-        return diagnose(dataclasses.replace(cfg, resume=True), overrides, policy_cls)
+        return diagnose(dataclasses.replace(cfg, resume=True), overrides)
     rank, world, device = runtime.init_distributed(cfg.device, cfg.threads, cfg.num_workers)
     try:
         with runtime.sigterm_as_interrupt():
-            trainer = setup(cfg, overrides, rank, world, device, runtime.command_line(prog, argv), policy_cls)
+            run = setup(cfg, overrides, rank, world, device, runtime.command_line("lfm.py", argv))
             stop = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
-            if trainer.step >= stop:
-                print(f"{cfg.out} is already at step {trainer.step} (>= {stop}); nothing to do")
-                return trainer
-            trainer.run(stop)
+            if run.start >= stop:
+                print(f"{cfg.out} is already at step {run.start} (>= {stop}); nothing to do")
+                return {"step": run.start}
+            t = train(cfg, run, stop, rank, world)
             if world > 1:
                 dist.barrier()
-            t = trainer.totals
             if rank == 0:
-                print(f"done: step {trainer.step} -> {cfg.out}; {t['samples'] / max(t['time'], 1e-9):.1f} samples/s, "
-                      f"data wait {100 * t['wait'] / max(t['time'], 1e-9):.1f}% of step time; metrics {trainer.metrics_path}")
-            return trainer
+                print(f"done: step {t['step']} -> {cfg.out}; {t['samples'] / max(t['time'], 1e-9):.1f} samples/s, "
+                      f"data wait {100 * t['wait'] / max(t['time'], 1e-9):.1f}% of step time; "
+                      f"metrics {metrics_path(cfg)}")
+            return t
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()

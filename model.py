@@ -306,8 +306,6 @@ def repeat_prefix(p: Prefix, k: int) -> Prefix:
 
 # ----------------------------------------------------------------------------------------------- policy
 class XSVLA(nn.Module):
-    config_class = XSVLAConfig  # what from_pretrained reads config.json into (a study's subclass names its own)
-
     def __init__(self, cfg: XSVLAConfig, vlm=None, processor=None):
         super().__init__()
         self.cfg = cfg
@@ -509,7 +507,7 @@ class XSVLA(nn.Module):
         recorded, note = as_recorded(meta)
         if note:
             print(f"{ckpt}: {note}")
-        cfg = cls.config_class.from_dict(recorded)
+        cfg = XSVLAConfig.from_dict(recorded)
         vlm = SmolVLMForConditionalGeneration(SmolVLMConfig.from_dict(meta["vlm_config"]))
         processor = load_processor(ckpt) if (ckpt / "processor_config.json").exists() else None
         policy = cls(cfg, vlm, processor)
@@ -536,15 +534,14 @@ def as_recorded(meta: dict) -> tuple[dict, str]:
                " (sim_eval.py --n_action_steps N overrides it)")
 
 
-def load_policy(path, device="cpu", want: dict | None = None, policy_cls: type[XSVLA] = XSVLA) -> XSVLA:
-    """The one policy loader: policy_cls.from_pretrained (XSVLA, or a study's subclass of it) with the checks that
-    turn a wrong folder into one clear message (no checkpoint, not loadable, config fields other than `want`, no
-    normalisation stats for state and action)."""
+def load_policy(path, device="cpu", want: dict | None = None) -> XSVLA:
+    """The one policy loader: XSVLA.from_pretrained with the checks that turn a wrong folder into one clear message
+    (no checkpoint, not loadable, config fields other than `want`, no normalisation stats for state and action)."""
     if not (Path(path) / "config.json").is_file():
         raise SystemExit(f"--ckpt {path}: no checkpoint there (expected a folder with config.json written by "
                          f"`python lfm.py`)")
     try:
-        policy = policy_cls.from_pretrained(path, device=str(device))
+        policy = XSVLA.from_pretrained(path, device=str(device))
     except Exception as e:
         raise SystemExit(f"--ckpt {path}: cannot load as an XS-VLA checkpoint ({type(e).__name__}: {e})")
     bad = {k: getattr(policy.cfg, k) for k, v in (want or {}).items() if getattr(policy.cfg, k) != v}
@@ -556,11 +553,17 @@ def load_policy(path, device="cpu", want: dict | None = None, policy_cls: type[X
     return policy
 
 
-def check_stats(stats: dict, cfg: XSVLAConfig):
-    """Normalisation stats keyed by feature name; state/action entries must have state_dim/action_dim values."""
+def check_stats(stats: dict, cfg: XSVLAConfig, state_key: str | None = None, action_key: str | None = None):
+    """Normalisation stats keyed by feature name; state/action entries must have state_dim/action_dim values. The
+    entries named `state_key` and `action_key` must be there, and are state and action whatever their names."""
+    stats = stats or {}
+    for key in (state_key, action_key):
+        if key is not None and key not in stats:
+            raise ValueError(f"no normalisation stats for {key!r} (have: {sorted(stats)})")
     for name, entry in stats.items():
-        want = ("state_dim", cfg.state_dim) if name.endswith("state") else \
-               ("action_dim", cfg.action_dim) if name.split(".")[-1] in ("action", "actions") else None
+        want = ("state_dim", cfg.state_dim) if name == state_key or name.endswith("state") else \
+               ("action_dim", cfg.action_dim) if name == action_key or name.split(".")[-1] in ("action", "actions") \
+               else None
         for stat, value in entry.items() if want else ():
             if stat == "count":  # a frame count (data.compute_stats, meta/stats.json), not a per-dim value
                 continue

@@ -77,6 +77,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -254,9 +255,8 @@ def build_policy(cfg: EvalConfig, wrapper=ModelPolicy):
     checkpoint."""
     if cfg.policy != "model":
         return ExpertPolicy() if cfg.policy == "expert" else RandomPolicy()
-    device = ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else cfg.device
-    if device == "cuda" and "LOCAL_RANK" in os.environ:  # torchrun: one GPU per rank
-        device = f"cuda:{int(os.environ['LOCAL_RANK']) % torch.cuda.device_count()}"
+    local = int(os.environ.get("LOCAL_RANK", 0)) % max(1, torch.cuda.device_count())  # torchrun: one GPU per rank
+    device = str(runtime.resolve_device(cfg.device, local))  # the training scripts' rule
     return wrapper(load_checkpoint(cfg.ckpt, device), cfg.n_action_steps, cfg.num_steps, device, cfg.binary_gripper)
 
 
@@ -511,7 +511,6 @@ def summarize(cfg: EvalConfig, results: list[dict], config: dict, timing: dict) 
 
 def run_config(cfg: EvalConfig, argv: list[str], prog: str = "sim_eval.py") -> dict:
     """Command line, flags, versions, checkpoint + train config (read without loading weights)."""
-    import mujoco
     versions = {"python": sys.version.split()[0], "torch": torch.__version__, "mujoco": mujoco.__version__}
     ckpt = None
     if cfg.policy == "model":

@@ -162,12 +162,7 @@ class StateActionChunks(data.ChunkDataset):
 
     def __getitem__(self, j: int) -> dict:
         i = int(self.indices[j])
-        steps = np.arange(i, i + self.chunk_size)
-        is_pad = steps >= self._end[i]
-        actions = self._action[np.minimum(steps, self._end[i] - 1)]  # (S, A)
-        return {"state": torch.from_numpy(self.normalizer.normalize(self.state_key, self._state[i])),
-                "actions": torch.from_numpy(self.normalizer.normalize(self.action_key, actions)),
-                "action_is_pad": torch.from_numpy(is_pad), "episode_pos": int(self._episode_pos[i])}
+        return {**self.state_and_chunk(i), "episode_pos": int(self._episode_pos[i])}
 
 
 @torch.no_grad()

@@ -165,19 +165,19 @@ def test_random_shift_changes_the_training_images_and_repeats_under_a_seed(datas
 
 def test_ctrl_c_saves_and_resume_gives_the_same_losses_as_a_straight_run(dataset, straight, tmp_path, monkeypatch):
     out = tmp_path / "resumed.ckpt"
-    step = lfm.Trainer.train_step
+    step = lfm.kl_weight_at  # called once per update, with its 0-based index
 
-    def interrupted(self, items):  # Ctrl-C arrives after 2 steps
-        if self.step == 2:
+    def interrupted(i, *args):  # Ctrl-C arrives after 2 steps
+        if i == 2:
             raise KeyboardInterrupt
-        return step(self, items)
+        return step(i, *args)
 
-    monkeypatch.setattr(lfm.Trainer, "train_step", interrupted)
+    monkeypatch.setattr(lfm, "kl_weight_at", interrupted)
     with pytest.raises(SystemExit) as e:
         run(dataset, out, "--save_every", "100")
     assert e.value.code == 130
     assert torch.load(out / lfm.TRAIN_STATE, weights_only=True)["step"] == 2  # saved on the way out
-    monkeypatch.setattr(lfm.Trainer, "train_step", step)
+    monkeypatch.setattr(lfm, "kl_weight_at", step)
     run(dataset, out, "--resume")
     keys = ("step", "loss", "flow_loss", "kl", "lr", "grad_norm")
     a = [tuple(m[k] for k in keys) for m in train_lines(straight)]
@@ -209,17 +209,17 @@ def test_ema_is_what_is_saved_and_evaluated_and_resumes_exactly(dataset, tmp_pat
     assert any(not torch.equal(v, saved[k]) for k, v in state["weights"].items())  # the average, not the last weights
     evals = [m for m in metrics(straight) if "eval_flow_loss_z0" in m]
     assert all(m["eval_flow_loss_z"] != m["eval_raw_flow_loss_z"] for m in evals)  # both curves, not one twice
-    step = lfm.Trainer.train_step
+    step = lfm.kl_weight_at
 
-    def interrupted(self, items):
-        if self.step == 2:
+    def interrupted(i, *args):
+        if i == 2:
             raise KeyboardInterrupt
-        return step(self, items)
+        return step(i, *args)
 
-    monkeypatch.setattr(lfm.Trainer, "train_step", interrupted)
+    monkeypatch.setattr(lfm, "kl_weight_at", interrupted)
     with pytest.raises(SystemExit):
         run(dataset, out, "--ema_decay", "0.9", "--save_every", "100")
-    monkeypatch.setattr(lfm.Trainer, "train_step", step)
+    monkeypatch.setattr(lfm, "kl_weight_at", step)
     with pytest.raises(SystemExit, match="--ema_decay 0.9"):
         run(dataset, out, "--resume")
     run(dataset, out, "--resume", "--ema_decay", "0.9")

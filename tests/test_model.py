@@ -273,6 +273,10 @@ def test_check_stats_ignores_count_and_refuses_wrong_dims():
     M.check_stats(ok, cfg)
     with pytest.raises(ValueError, match=r"stats\['action'\]\['std'\] has 3 values"):
         M.check_stats({"action": {"std": [1.0] * 3}}, cfg)
+    with pytest.raises(ValueError, match=r"no normalisation stats for 'action' \(have: \['observation.state'\]\)"):
+        M.check_stats({"observation.state": ok["observation.state"]}, cfg, "observation.state", "action")
+    with pytest.raises(ValueError, match=r"stats\['joints'\]\['mean'\] has 8 values, but action_dim = 7"):
+        M.check_stats({"joints": {"mean": [0.0] * 8}}, cfg, action_key="joints")  # named by the key, not the suffix
 
 
 def test_paper_preset_builds_from_config_without_download(capsys):
