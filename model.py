@@ -321,8 +321,6 @@ class XSVLA(nn.Module):
         tc = vlm.config.text_config
         D, E = tc.hidden_size, int(tc.hidden_size * cfg.expert_width_ratio)
         self.state_proj = nn.Sequential(nn.Linear(cfg.state_dim, D), nn.SiLU(), nn.Linear(D, D))
-        self.cvae = CVAEEncoder(cfg) if cfg.use_latent else None
-        self.z_proj = nn.Linear(cfg.latent_dim, D) if cfg.use_latent else None
         self.action_in = nn.Linear(cfg.action_dim, E)
         self.time_mlp = nn.Sequential(nn.Linear(2 * E, E), nn.SiLU(), nn.Linear(E, E))
         self.expert = nn.ModuleList(
@@ -330,6 +328,10 @@ class XSVLA(nn.Module):
                         cross=i % cfg.self_attn_every != 0, eps=tc.rms_norm_eps) for i in range(cfg.num_vlm_layers))
         self.expert_norm = nn.RMSNorm(E, eps=tc.rms_norm_eps)
         self.action_out = nn.Linear(E, cfg.action_dim)
+        # the latent's modules last, so that at one seed a policy with and one without them start from the same
+        # weights everywhere else (the ablation's arms differ by the latent alone)
+        self.cvae = CVAEEncoder(cfg) if cfg.use_latent else None
+        self.z_proj = nn.Linear(cfg.latent_dim, D) if cfg.use_latent else None
         last = f"text_model.layers.{cfg.num_vlm_layers - 1}."
         self._freeze(["text_model.norm."] + [last + s for s in ("self_attn.q_proj", "self_attn.o_proj", "mlp.",
                                                                  "post_attention_layernorm")])
@@ -410,13 +412,14 @@ class XSVLA(nn.Module):
         and the flow loss is their mean: the same expectation at lower variance, for the price of the expert alone
         (the prefix is most of a step). [silent; 1 = one draw per sample, as SmolVLA]"""
         A, pad = batch["actions"], batch["action_is_pad"]  # (B, S, A), (B, S)
+        n = len(A) * flow_samples  # noise and time before z, so that both arms of the ablation draw the same ones
+        eps = self.sample_noise(n, device=A.device) if eps is None else eps  # (B * K, S, A)
+        tau = sample_tau(n, self.cfg, A.device) if tau is None else tau  # (B * K,)
         z, mu, logvar = self.latent(batch, z_mode)  # (B, Z) | None
         prefix = self.encode_prefix(batch, z)
         if flow_samples > 1:  # row b * K + k is draw k of sample b
             A, pad = A.repeat_interleave(flow_samples, 0), pad.repeat_interleave(flow_samples, 0)
             prefix = repeat_prefix(prefix, flow_samples)
-        eps = self.sample_noise(len(A), device=A.device) if eps is None else eps  # (B * K, S, A)
-        tau = sample_tau(len(A), self.cfg, A.device) if tau is None else tau  # (B * K,)
         A_tau, u = interpolate(eps, A, tau)  # (1 - tau) eps + tau A,  A - eps
         v = self.velocity(prefix, A_tau, tau)
         l_fm = masked_mean(F.huber_loss(v, u.float(), reduction="none", delta=self.cfg.huber_delta), ~pad)

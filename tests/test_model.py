@@ -98,6 +98,25 @@ def test_z_dropout_feeds_z_zero_in_training_only():
         M.XSVLAConfig.preset("tiny", z_dropout=1.5)
 
 
+def test_latent_and_no_latent_arms_share_initial_weights_and_each_steps_noise(monkeypatch):
+    """At one seed the ablation's arms differ by the latent alone: every module both have starts the same, and a
+    training step draws the same flow noise and time in both (z is drawn after them)."""
+    arms = {}
+    for use_latent in (True, False):
+        torch.manual_seed(0)
+        arms[use_latent] = M.XSVLA(M.XSVLAConfig.preset("tiny", use_latent=use_latent, **SMALL)).train()
+    with_z, without = arms[True].state_dict(), arms[False].state_dict()
+    assert set(without) < set(with_z) and all(torch.equal(v, with_z[k]) for k, v in without.items())
+    seen, real = [], M.interpolate
+    monkeypatch.setattr(M, "interpolate", lambda eps, A, tau: seen.append((eps, tau)) or real(eps, A, tau))
+    batch = make_batch(arms[True])
+    for policy in arms.values():
+        torch.manual_seed(1)
+        policy(batch, kl_weight=1.0)
+    (eps_z, tau_z), (eps, tau) = seen
+    assert torch.equal(eps_z, eps) and torch.equal(tau_z, tau)
+
+
 def test_inference_bypasses_cvae_and_uses_z_zero(policy):
     seen = []
     h1 = policy.cvae.register_forward_hook(lambda *a: seen.append("cvae"))
