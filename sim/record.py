@@ -4,11 +4,13 @@ Every task of the chosen suites is attempted `episodes_per_task` times by expert
 operator styles rotating across repetitions and tasks; failed demonstrations are discarded (counted in
 meta/info.json's "tabletop" block with the recording config). Each frame keeps both cameras (PNG), the state,
 the action, and the simulator's annotation of the current sub-task's target (annotation.target_center /
-target_visible), which CSD's oracle teacher reads. Episodes are written repetition-major, so data.split_episodes'
-held-out tail covers every task. Workers are spawned processes, each with its own environments (EGL contexts do
-not survive a fork). `--styles` records a subset of the operators on the same layouts (the seeds do not depend
-on it): `--styles right_mid` is the single-operator control for the multi-operator default. `--layouts` picks the layout
-protocol (tabletop.py's module docstring, "Layouts"): libero, the default, or random; meta/info.json records it.
+target_visible), which CSD's oracle teacher reads. Each episode's row in meta/episodes names its suite, task_id,
+seed and operator: lerobot's task table keys by instruction, which three pairs of tasks share. Episodes are written
+repetition-major, so data.split_episodes' held-out tail covers every task. Workers are spawned processes, each with
+its own environments (EGL contexts do not survive a fork). `--styles` records a subset of the operators on the same
+layouts (the seeds do not depend on it): `--styles right_mid` is the single-operator control for the multi-operator
+default. `--layouts` picks the layout protocol (tabletop.py's module docstring, "Layouts"): libero, the default, or
+random; meta/info.json records it.
 
 `--action_noise s` records DART-style demonstrations (Laskey et al. 2017, "DART: Noise Injection for Robust
 Imitation Learning"): the simulator executes the operator's action plus temporally correlated Gaussian noise
@@ -45,7 +47,7 @@ from sim import expert, tabletop
 from sim.tabletop import EXPERT_STYLES
 from xsvla import runtime
 from xsvla.lerobot import (ACTION_KEY, FPS, INDEX_KEYS, LIBERO_IMAGE_KEYS, STATE_KEY, TARGET_CENTER_KEY,
-                           TARGET_VISIBLE_KEY, DatasetWriter, encode_png)
+                           TARGET_VISIBLE_KEY, DatasetWriter, encode_png, image_stats, stats_frame_indices)
 
 DEFAULT_DATASET = "demos/tabletop"  # relative to the current dir; the embedded dataset (gitignored)
 DEFAULT_EPISODES_PER_TASK = 10
@@ -55,7 +57,7 @@ ACTION_NAMES = ["dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper"]
 
 def tabletop_features(image_size: int) -> dict:
     """info.json features of a recorded tabletop dataset (index columns included)."""
-    img = {"dtype": "image", "shape": [image_size, image_size, 3], "names": ["height", "width", "channel"]}
+    img = {"dtype": "image", "shape": [image_size, image_size, 3], "names": ["height", "width", "channels"]}
     feats = {
         LIBERO_IMAGE_KEYS[0]: dict(img), LIBERO_IMAGE_KEYS[1]: dict(img),
         STATE_KEY: {"dtype": "float32", "shape": [8], "names": STATE_NAMES},
@@ -167,7 +169,8 @@ def close_envs(envs) -> None:
 
 
 def _record_one(job: dict) -> dict:
-    """Run one scripted demonstration; frames hold PNG bytes (encoded here, in the worker)."""
+    """Run one scripted demonstration; frames hold PNG bytes (encoded here, in the worker), and the cameras' stats
+    come from the raw frames lerobot samples (so the writer decodes none)."""
     key = (job["suite"], job["task_id"], job["image_size"], job["layouts"])
     if key not in _ENVS:
         _ENVS[key] = tabletop.make_env(job["suite"], job["task_id"], image_size=job["image_size"],
@@ -179,9 +182,10 @@ def _record_one(job: dict) -> dict:
     obs, info = env.reset(seed=job["seed"])
     operator.reset(env)
     cols = {k: [] for k in (*LIBERO_IMAGE_KEYS, STATE_KEY, ACTION_KEY, TARGET_CENTER_KEY, TARGET_VISIBLE_KEY)}
-    success = False
+    success, shown = False, []
     for _ in range(env.max_episode_steps):
         action = np.asarray(operator.act(env), np.float32)
+        shown.append((obs["agentview_image"], obs["wrist_image"]))
         cols[LIBERO_IMAGE_KEYS[0]].append(encode_png(obs["agentview_image"]))
         cols[LIBERO_IMAGE_KEYS[1]].append(encode_png(obs["wrist_image"]))
         cols[STATE_KEY].append(np.asarray(obs["state"], np.float32))
@@ -195,7 +199,10 @@ def _record_one(job: dict) -> dict:
         if terminated or truncated:
             break
     frames = {k: (v if k in LIBERO_IMAGE_KEYS else np.stack(v)) for k, v in cols.items()}
-    return {**job, "success": success, "task": env.instruction, "frames": frames, "grasp_offset": offset}
+    pick = stats_frame_indices(len(shown))
+    stats = {k: image_stats(np.stack([shown[i][c] for i in pick])) for c, k in enumerate(LIBERO_IMAGE_KEYS)}
+    return {**job, "success": success, "task": env.instruction, "frames": frames, "camera_stats": stats,
+            "grasp_offset": offset}
 
 
 def record_jobs(cfg: RecordConfig) -> list[dict]:
@@ -244,8 +251,9 @@ def record(out: str = DEFAULT_DATASET, suite: str = "all", tasks: str = "",
                 discarded += 1
             else:
                 extra = {"grasp_offset": r["grasp_offset"]} if cfg.grasp_jitter else {}
-                writer.add_episode(r["frames"], r["task"], suite=r["suite"], task_id=r["task_id"], seed=r["seed"],
-                                   operator_id=r["style"], operator_style=tabletop.EXPERT_STYLES[r["style"]], **extra)
+                writer.add_episode(r["frames"], r["task"], r["camera_stats"], suite=r["suite"], task_id=r["task_id"],
+                                   seed=r["seed"], operator_id=r["style"],
+                                   operator_style=tabletop.EXPERT_STYLES[r["style"]], **extra)
             bar.set_postfix(kept=len(writer.episodes), discarded=discarded, frames=writer.num_frames)
     finally:
         if pool:

@@ -2,6 +2,7 @@
 import json
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from sim import expert, record, tabletop
@@ -37,6 +38,13 @@ def test_record_reads_back_frame_exact(tmp_path):
         obs, _, _, _, inf = env.step(action)
     assert inf["success"]  # the last recorded action completed the task
     record.close_envs([env])
+    row = pq.read_table(out / "meta/episodes/chunk-000/file-000.parquet").to_pylist()[0]
+    for key in lerobot.LIBERO_IMAGE_KEYS:  # the workers' camera stats: lerobot's sample of the frames recorded
+        pick = ep["from_index"] + lerobot.stats_frame_indices(ep["length"])
+        for name, value in lerobot.image_stats(np.stack([ds.image(key, int(i)) for i in pick])).items():
+            np.testing.assert_allclose(row[f"stats/{key}/{name}"], value, rtol=1e-12, err_msg=f"{key} {name}")
+        sampled = sum(len(lerobot.stats_frame_indices(e["length"])) for e in ds.episodes)
+        assert ds.stats[key]["count"] == [sampled]  # lerobot-train reads meta/stats.json's entry of every camera
 
 
 def test_record_refuses_an_existing_dataset_and_an_unknown_suite(tmp_path):

@@ -2,8 +2,9 @@
 not install beside this stack).
 
 Written (v3.0): meta/info.json, meta/tasks.parquet (indexed by the task string, as pandas writes it),
-meta/episodes/chunk-000/file-000.parquet, meta/stats.json and data/chunk-000/file-000.parquet with camera frames as
-PNG bytes in {bytes, path} structs, as HuggingFaceVLA/libero stores them. Read: those, v3.0 datasets whose cameras
+meta/episodes/chunk-000/file-000.parquet (with each episode's stats), meta/stats.json (every feature's, cameras
+included, with lerobot's quantiles) and data/chunk-000/file-000.parquet with camera frames as PNG bytes in
+{bytes, path} structs, as HuggingFaceVLA/libero stores them. Read: those, v3.0 datasets whose cameras
 are MP4 videos (decoded with PyAV at from_timestamp + timestamp, as lerobot does), v2.1 datasets (one parquet per
 episode, meta/episodes.jsonl, meta/tasks.jsonl) and hub ids. The feature keys are LIBERO's.
 
@@ -47,12 +48,98 @@ def encode_png(img: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def decode_image(data: bytes) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+
+
+# ----------------------------------------------------------------------------- lerobot's statistics
+# What lerobot v0.4.4's writer stores (src/lerobot/datasets/compute_stats.py: compute_episode_stats,
+# get_feature_stats, RunningQuantileStats, sample_indices, auto_downsample_height_width, aggregate_feature_stats):
+# per episode and feature (strings aside) min, max, mean, std, count and five quantiles; cameras per channel, on a
+# subsample of frames, pixel / 255, shape (3, 1, 1), count = frames sampled; the dataset's stats aggregate them.
+# We compute in float64 throughout (lerobot v0.4.4 squares uint8 pixels, which wraps; fixed upstream since).
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)  # DEFAULT_QUANTILES
+QUANTILE_KEYS = tuple(f"q{round(q * 100):02d}" for q in QUANTILES)  # q01 q10 q50 q90 q99
+QUANTILE_BINS = 5000  # RunningQuantileStats' histogram
+
+
+def stats_frame_indices(n: int) -> np.ndarray:
+    """The frames of an n-frame episode its camera stats are computed on (sample_indices): all of them below 100,
+    else n^0.75 of them (at least 100, at most 10,000), evenly spaced."""
+    k = n if n < 100 else max(100, min(int(n ** 0.75), 10_000))
+    return np.round(np.linspace(0, n - 1, k)).astype(int)
+
+
+def stats_downsample(frames: np.ndarray) -> np.ndarray:
+    """(k, H, W, 3) frames strided as auto_downsample_height_width does: a longest side of 300 px or more to ~150."""
+    side = max(frames.shape[1:3])
+    return frames if side < 300 else frames[:, ::side // 150, ::side // 150]
+
+
+def histogram_quantiles(values: np.ndarray, weights: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """(len(QUANTILES),) estimates from samples taking `values` with multiplicities `weights`, as RunningQuantileStats
+    reads them after one batch: a QUANTILE_BINS-bin histogram over [lo - 1e-10, hi + 1e-10], linear inside the first
+    bin whose cumulative count reaches q * n; that bin being the first, its lower edge."""
+    edges = np.linspace(lo - 1e-10, hi + 1e-10, QUANTILE_BINS + 1)
+    bins = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, QUANTILE_BINS - 1)  # as np.histogram bins
+    cum = np.cumsum(np.bincount(bins, weights, QUANTILE_BINS))
+    target = np.asarray(QUANTILES) * cum[-1]
+    i = np.searchsorted(cum, target)  # cum[i - 1] < target <= cum[i], so bin i is not empty
+    before = np.where(i > 0, cum[i - 1], 0.0)
+    inside = edges[i] + (target - before) / (cum[i] - before) * (edges[i + 1] - edges[i])
+    return np.where(i == 0, edges[0], inside)
+
+
+def numeric_stats(x: np.ndarray) -> dict:
+    """One episode's stats of a numeric feature, x (T, D): per dim; a single frame gets its mean as every quantile
+    (_compute_basic_stats)."""
+    x = x.astype(np.float64)
+    stats = {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([len(x)])}
+    q = (np.repeat(x[:1], len(QUANTILES), 0) if len(x) < 2 else
+         np.stack([histogram_quantiles(c, np.ones(len(c)), c.min(), c.max()) for c in x.T], 1))  # (5, D)
+    return {**stats, **dict(zip(QUANTILE_KEYS, q))}
+
+
+def image_stats(frames: np.ndarray) -> dict:
+    """One episode's stats of a camera from its sampled frames, uint8 (k, H, W, 3): per channel over every pixel,
+    in [0, 1], shape (3, 1, 1); count k. Pixels are integers, so a 256-value histogram per channel holds them all."""
+    px = stats_downsample(frames).reshape(-1, 3)
+    hist = np.stack([np.bincount(px[:, c], minlength=256) for c in range(3)]).astype(np.float64)  # (3, 256)
+    v, n = np.arange(256.0), hist.sum(1)
+    mean = hist @ v / n
+    lo, hi = (hist > 0).argmax(1), 255 - (hist[:, ::-1] > 0).argmax(1)
+    stats = {"min": lo, "max": hi, "mean": mean, "std": np.sqrt(np.maximum(hist @ v ** 2 / n - mean ** 2, 0))}
+    q = np.stack([histogram_quantiles(v, h, a, b) for h, a, b in zip(hist, lo, hi)], 1)  # (5, 3)
+    stats.update(zip(QUANTILE_KEYS, q))
+    return {**{k: np.reshape(s / 255.0, (3, 1, 1)) for k, s in stats.items()}, "count": np.array([len(frames)])}
+
+
+def aggregate_stats(episodes: list[dict]) -> dict:
+    """A dataset's stats from its episodes' (aggregate_feature_stats): counts summed, means count-weighted,
+    variances pooled (each episode's variance plus its mean's squared offset), min of the mins, max of the maxes,
+    quantiles count-weighted (lerobot v0.4.4's rule; later versions take the envelope: min below q50, max above)."""
+    out = {}
+    for key in episodes[0]:
+        s = [e[key] for e in episodes]
+        n = np.array([e["count"][0] for e in s], np.float64)
+        w = (n / n.sum()).reshape(-1, *[1] * np.ndim(s[0]["mean"]))  # (E, 1...) broadcasts over the stat's shape
+        stack = lambda name: np.stack([e[name] for e in s])
+        mean = (w * stack("mean")).sum(0)
+        var = (w * (stack("std") ** 2 + (stack("mean") - mean) ** 2)).sum(0)
+        out[key] = {"min": stack("min").min(0), "max": stack("max").max(0), "mean": mean, "std": np.sqrt(var),
+                    "count": np.array([int(n.sum())]), **{q: (w * stack(q)).sum(0) for q in QUANTILE_KEYS}}
+    return out
+
+
 # ----------------------------------------------------------------------------- writer
 class DatasetWriter:
     """Streams episodes into one LeRobot v3.0 dataset (one row group per episode).
 
-    add_episode(frames, task, **episode_columns): frames maps every non-index feature to an
-    array with T rows (images: uint8 (T, H, W, 3) or a list of T PNG byte strings)."""
+    add_episode(frames, task, camera_stats=None, **episode_columns): frames maps every non-index feature to an
+    array with T rows (images: uint8 (T, H, W, 3) or a list of T PNG byte strings). Each episode's stats
+    (lerobot's, above) go into its meta/episodes row as stats/<feature>/<stat>, as lerobot flattens them; a camera
+    given as PNGs has its sampled frames decoded for them, unless camera_stats holds its image_stats() already
+    (computed where the raw frames are: the recorder's workers)."""
 
     def __init__(self, root: str | Path, features: dict, fps: int = FPS, robot_type: str = "tabletop"):
         self.root, self.features, self.fps, self.robot_type = Path(root), features, fps, robot_type
@@ -60,6 +147,7 @@ class DatasetWriter:
         self.image_keys = [k for k in self.user_keys if features[k]["dtype"] == "image"]
         self.tasks: dict[str, int] = {}
         self.episodes: list[dict] = []
+        self.episode_stats: list[dict] = []  # per episode: feature -> lerobot's stats (numpy)
         self.num_frames = 0
         self.acc: dict[str, list] = {}  # key -> [count, sum, sumsq, min, max] (float64)
         self.schema = pa.schema([(k, self._arrow_type(k)) for k in self.user_keys + list(INDEX_KEYS)])
@@ -76,20 +164,28 @@ class DatasetWriter:
         base = {"float32": pa.float32(), "float64": pa.float64(), "int64": pa.int64(), "bool": pa.bool_()}[f["dtype"]]
         return base if list(f["shape"]) == [1] else pa.list_(base, int(np.prod(f["shape"])))
 
-    def _column(self, key: str, value, n: int) -> pa.Array:
+    def _column(self, key: str, value, n: int, stats: dict | None = None) -> tuple[pa.Array, dict]:
+        """One episode's column of a feature and the episode's stats of it (a camera's may be given)."""
         f = self.features[key]
         if f["dtype"] == "image":
             pngs = value if isinstance(value, list) else [encode_png(im) for im in value]
+            pick = stats_frame_indices(n)
+            if stats is None:  # only the sampled frames are decoded
+                stats = image_stats(np.stack([decode_image(pngs[i]) for i in pick]) if isinstance(value, list)
+                                    else value[pick])
+            elif int(stats["count"][0]) != len(pick):
+                raise DatasetError(f"camera_stats['{key}'] counts {int(stats['count'][0])} frames; lerobot's sample "
+                                   f"of this {n}-frame episode has {len(pick)} (stats_frame_indices)")
             return pa.StructArray.from_arrays([pa.array(pngs, pa.binary()), pa.nulls(n, pa.string())],
-                                              names=["bytes", "path"])
+                                              names=["bytes", "path"]), stats
         arr = np.asarray(value).reshape(n, -1).astype(np.dtype(f["dtype"]))
         if arr.shape[1] != int(np.prod(f["shape"])):
             raise DatasetError(f"feature '{key}': episode rows have {arr.shape[1]} values, expected shape {f['shape']}")
         self._accumulate(key, arr)
         typ = self._arrow_type(key)
         if pa.types.is_fixed_size_list(typ):
-            return pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1)), typ.list_size)
-        return pa.array(arr[:, 0], typ)
+            return pa.FixedSizeListArray.from_arrays(pa.array(arr.reshape(-1)), typ.list_size), numeric_stats(arr)
+        return pa.array(arr[:, 0], typ), numeric_stats(arr)
 
     def _accumulate(self, key: str, arr: np.ndarray):
         a = arr.astype(np.float64)
@@ -100,7 +196,7 @@ class DatasetWriter:
             c = self.acc[key]
             self.acc[key] = [c[0] + s[0], c[1] + s[1], c[2] + s[2], np.minimum(c[3], s[3]), np.maximum(c[4], s[4])]
 
-    def add_episode(self, frames: dict, task: str, **episode_columns) -> int:
+    def add_episode(self, frames: dict, task: str, camera_stats: dict | None = None, **episode_columns) -> int:
         missing = [k for k in self.user_keys if k not in frames]
         if missing:
             raise DatasetError(f"episode is missing features {missing} (expected {self.user_keys})")
@@ -110,12 +206,15 @@ class DatasetWriter:
         idx = {"timestamp": np.arange(n) / self.fps, "frame_index": np.arange(n),
                "episode_index": np.full(n, ep), "index": self.num_frames + np.arange(n),
                "task_index": np.full(n, task_index)}
-        cols = [self._column(k, frames[k], n) for k in self.user_keys]
-        cols += [self._column(k, idx[k], n) for k in INDEX_KEYS]
-        self.writer.write_table(pa.Table.from_arrays(cols, schema=self.schema))
+        values = {**frames, **idx}
+        given = camera_stats or {}
+        cols, stats = zip(*(self._column(k, values[k], n, given.get(k)) for k in self.schema.names))
+        self.writer.write_table(pa.Table.from_arrays(list(cols), schema=self.schema))
+        self.episode_stats.append(dict(zip(self.schema.names, stats)))
+        flat = {f"stats/{k}/{name}": v.tolist() for k, d in self.episode_stats[-1].items() for name, v in d.items()}
         self.episodes.append({"episode_index": ep, "tasks": [task], "length": n,
                               "data/chunk_index": 0, "data/file_index": 0,
-                              "dataset_from_index": self.num_frames, "dataset_to_index": self.num_frames + n,
+                              "dataset_from_index": self.num_frames, "dataset_to_index": self.num_frames + n, **flat,
                               "meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0, **episode_columns})
         self.num_frames += n
         return ep
@@ -126,11 +225,17 @@ class DatasetWriter:
         (meta / "episodes/chunk-000").mkdir(parents=True, exist_ok=True)
         pq.write_table(pa.Table.from_pylist(self.episodes), self.root / EPISODES_PATH)
         _write_tasks_parquet(meta / "tasks.parquet", list(self.tasks))
+        agg = aggregate_stats(self.episode_stats) if self.episode_stats else {}
         stats = {}
-        for k, (n, s, ss, lo, hi) in self.acc.items():
+        for k in agg:  # cameras: the episodes' aggregate; numeric features: exact over every frame, and the quantiles
+            if k in self.image_keys:
+                stats[k] = {name: v.tolist() for name, v in agg[k].items()}
+                continue
+            n, s, ss, lo, hi = self.acc[k]
             mean = s / n
             std = np.sqrt(np.maximum(ss / n - mean * mean, 0.0))
-            stats[k] = {"mean": mean.tolist(), "std": std.tolist(), "min": lo.tolist(), "max": hi.tolist(), "count": [int(n)]}
+            stats[k] = {"mean": mean.tolist(), "std": std.tolist(), "min": lo.tolist(), "max": hi.tolist(),
+                        "count": [int(n)], **{q: agg[k][q].tolist() for q in QUANTILE_KEYS}}
         (meta / "stats.json").write_text(json.dumps(stats, indent=2))
         info = {"codebase_version": "v3.0", "robot_type": self.robot_type,
                 "total_episodes": len(self.episodes), "total_frames": self.num_frames,
@@ -301,7 +406,9 @@ class LeRobotDataset:
         ep_files = sorted((self.root / "meta/episodes").glob("chunk-*/file-*.parquet"))
         if not ep_files:
             raise DatasetError(f"{self.root / 'meta/episodes'}: no episode metadata files")
-        self.episodes = sorted((r for f in ep_files for r in read_parquet(f).to_pylist()), key=lambda r: r["episode_index"])
+        tables = [read_parquet(f) for f in ep_files]  # without the per-episode stats, as lerobot's load_episodes
+        tables = [t.select([c for c in t.column_names if not c.startswith("stats/")]) for t in tables]
+        self.episodes = sorted((r for t in tables for r in t.to_pylist()), key=lambda r: r["episode_index"])
         files = sorted((self.root / "data").glob("chunk-*/file-*.parquet"))
         if not files:
             raise DatasetError(f"{self.root / 'data'}: no data parquet files")
@@ -411,7 +518,7 @@ class LeRobotDataset:
                 raise DatasetError(f"{self.root / 'data'}: frame {i} of '{key}' has neither bytes nor a path")
             data = (self.root / path).read_bytes()
         try:
-            return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"))
+            return decode_image(data)
         except Exception as e:
             raise DatasetError(f"{self.root / 'data'}: frame {i} of '{key}' is not a decodable image ({e})") from None
 
