@@ -117,6 +117,13 @@ class EvalConfig:
     demo_layouts: str = ""  # LeRobot dataset folder: replay its recorded layouts per task (training-layout check)
     quiet: bool = False  # no progress bar
 
+    prog = "sim_eval.py"  # the script its results' command names (a class attribute, not a flag)
+
+    def policy_class(self) -> type:
+        """The closed-loop wrapper around a --policy model checkpoint: ModelPolicy. The one extension point of this
+        protocol: a study's config subclass returns its own (analysis/prior_eval.py), and its prog."""
+        return ModelPolicy
+
     def __post_init__(self):
         if self.policy not in POLICIES:
             raise SystemExit(f"--policy {self.policy!r}: expected one of {', '.join(POLICIES)}")
@@ -250,14 +257,13 @@ class ModelPolicy:
         return self.queue.popleft()
 
 
-def build_policy(cfg: EvalConfig, wrapper=ModelPolicy):
-    """The closed-loop policy of cfg; for --policy model, wrapper (ModelPolicy, or a study's subclass) around the
-    checkpoint."""
+def build_policy(cfg: EvalConfig):
+    """The closed-loop policy of cfg; for --policy model, cfg.policy_class() around the checkpoint."""
     if cfg.policy != "model":
         return ExpertPolicy() if cfg.policy == "expert" else RandomPolicy()
     local = int(os.environ.get("LOCAL_RANK", 0)) % max(1, torch.cuda.device_count())  # torchrun: one GPU per rank
     device = str(runtime.resolve_device(cfg.device, local))  # the training scripts' rule
-    return wrapper(load_checkpoint(cfg.ckpt, device), cfg.n_action_steps, cfg.num_steps, device, cfg.binary_gripper)
+    return cfg.policy_class()(load_checkpoint(cfg.ckpt, device), cfg.n_action_steps, cfg.num_steps, device, cfg.binary_gripper)
 
 
 # ----------------------------------------------------------------------------- episodes
@@ -314,11 +320,11 @@ def job_key(r: dict) -> tuple:
 _W: dict = {}  # per-process worker state: cfg, policy, the current env, setup time
 
 
-def _worker_init(cfg: EvalConfig, wrapper):
+def _worker_init(cfg: EvalConfig):
     if cfg.threads or cfg.workers > 1 or int(os.environ.get("WORLD_SIZE", "1")) > 1:
         torch.set_num_threads(cfg.threads or 1)
     t0 = time.perf_counter()
-    _W.update(cfg=cfg, policy=build_policy(cfg, wrapper), key=None, env=None)
+    _W.update(cfg=cfg, policy=build_policy(cfg), key=None, env=None)
     _W["setup_s"] = time.perf_counter() - t0
 
 
@@ -406,7 +412,7 @@ def rollout(env, policy, obs: dict, limit: int, res: dict, video) -> dict:
     return obs
 
 
-def run_local(cfg: EvalConfig, jobs: list[dict], desc: str = "eval", wrapper=ModelPolicy) -> list[dict]:
+def run_local(cfg: EvalConfig, jobs: list[dict], desc: str = "eval") -> list[dict]:
     """Run jobs in this process (workers == 1) or in a spawn pool; results sorted by episode key.
 
     Ctrl-C or SIGTERM stops the workers at once and exits with one line; no partial JSON is written (a partial
@@ -417,11 +423,11 @@ def run_local(cfg: EvalConfig, jobs: list[dict], desc: str = "eval", wrapper=Mod
     try:
         with runtime.sigterm_as_interrupt():
             if cfg.workers > 1:
-                pool = mp.get_context("spawn").Pool(cfg.workers, _pool_init, (cfg, wrapper))
+                pool = mp.get_context("spawn").Pool(cfg.workers, _pool_init, (cfg,))
                 chunk = max(1, min(cfg.episodes_per_task, len(jobs) // (2 * cfg.workers)))  # whole tasks where possible
                 it = pool.imap_unordered(_run_job_timed, jobs, chunksize=chunk)
             else:
-                _worker_init(cfg, wrapper)
+                _worker_init(cfg)
                 it = map(_run_job_timed, jobs)
             for r in it:
                 results.append(r)
@@ -442,13 +448,13 @@ def run_local(cfg: EvalConfig, jobs: list[dict], desc: str = "eval", wrapper=Mod
     return sorted(results, key=job_key)
 
 
-def _pool_init(cfg: EvalConfig, wrapper):
+def _pool_init(cfg: EvalConfig):
     """A pool worker leaves Ctrl-C to its parent, which terminates the pool (no traceback per worker), and frees
     its simulator's GL context on a clean exit, before the interpreter's own exit hooks have torn EGL down (left
     to those, the renderer's finalizer printed an EGL_NOT_INITIALIZED traceback from every worker)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     mp.util.Finalize(None, _drop_env, exitpriority=0)
-    _worker_init(cfg, wrapper)
+    _worker_init(cfg)
 
 
 def _run_job_timed(job: dict) -> dict:
@@ -469,10 +475,10 @@ def distributed() -> tuple[int, int]:
     return torch.distributed.get_rank(), world
 
 
-def run_episodes(cfg: EvalConfig, wrapper=ModelPolicy) -> list[dict]:
+def run_episodes(cfg: EvalConfig) -> list[dict]:
     """All episodes of the run: sharded over torchrun ranks, each shard over local workers, gathered everywhere."""
     rank, world = distributed()
-    mine = run_local(cfg, make_jobs(cfg)[rank::world], f"eval[{rank}/{world}]" if world > 1 else "eval", wrapper)
+    mine = run_local(cfg, make_jobs(cfg)[rank::world], f"eval[{rank}/{world}]" if world > 1 else "eval")
     if world == 1:
         return mine
     gathered = [None] * world
@@ -509,7 +515,7 @@ def summarize(cfg: EvalConfig, results: list[dict], config: dict, timing: dict) 
     return out
 
 
-def run_config(cfg: EvalConfig, argv: list[str], prog: str = "sim_eval.py") -> dict:
+def run_config(cfg: EvalConfig, argv: list[str]) -> dict:
     """Command line, flags, versions, checkpoint + train config (read without loading weights)."""
     versions = {"python": sys.version.split()[0], "torch": torch.__version__, "mujoco": mujoco.__version__}
     ckpt = None
@@ -518,7 +524,7 @@ def run_config(cfg: EvalConfig, argv: list[str], prog: str = "sim_eval.py") -> d
         ckpt = {"path": str(Path(cfg.ckpt).resolve()), "model_config": raw.get("xsvla"),
                 "train_config": raw.get("train_config") or None,
                 "n_action_steps": cfg.n_action_steps or model.as_recorded(raw)[0]["n_action_steps"]}  # executed
-    return {"command": runtime.command_line(prog, argv), "eval": dataclasses.asdict(cfg),
+    return {"command": runtime.command_line(cfg.prog, argv), "eval": dataclasses.asdict(cfg),
             "world_size": int(os.environ.get("WORLD_SIZE", "1")), "versions": versions, "checkpoint": ckpt}
 
 
@@ -527,16 +533,14 @@ def main(argv: list[str] | None = None) -> dict | None:
     return run_eval(parse_args(argv), argv)
 
 
-def run_eval(cfg: EvalConfig, argv: list[str], wrapper=ModelPolicy, prog: str = "sim_eval.py") -> dict | None:
-    """The evaluation cfg describes -> its results (rank 0; None elsewhere), written to --json and printed.
-    wrapper: the closed-loop class around a checkpoint (a study's subclass of ModelPolicy, analysis/prior_eval.py);
-    prog: the script named in the recorded command."""
+def run_eval(cfg: EvalConfig, argv: list[str]) -> dict | None:
+    """The evaluation cfg describes -> its results (rank 0; None elsewhere), written to --json and printed."""
     if cfg.policy == "model" and not (Path(cfg.ckpt) / "config.json").is_file():
         load_checkpoint(cfg.ckpt, "cpu")  # the clear "no checkpoint" message, before any worker starts
     if any(s in LIBERO_STEP_LIMITS for s in expand_suites(cfg.suite)):
         import_libero()
     t0 = time.perf_counter()
-    results = run_episodes(cfg, wrapper)
+    results = run_episodes(cfg)
     wall = time.perf_counter() - t0
     rank, world = distributed()
     if world > 1:
@@ -548,7 +552,7 @@ def run_eval(cfg: EvalConfig, argv: list[str], wrapper=ModelPolicy, prog: str = 
     timing = {"wall_s": wall, "setup_s": setup, "policy_s": pol, "sim_s": sim, "cpu_s": cpu, "steps": steps,
               "policy_ms_per_step": 1e3 * pol / max(steps, 1), "sim_ms_per_step": 1e3 * sim / max(steps, 1),
               "episodes_per_min": 60 * len(results) / max(wall, 1e-9)}
-    out = summarize(cfg, results, run_config(cfg, argv, prog), timing)
+    out = summarize(cfg, results, run_config(cfg, argv), timing)
     validate_results(out)
     if cfg.video_dir:
         for s in out["suites"]:

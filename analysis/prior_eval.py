@@ -25,6 +25,10 @@ from xsvla import runtime
 @dataclass
 class PriorEvalConfig(sim_eval.EvalConfig):
     latent: str = "prior"  # z at inference: prior (z ~ N(0, I) per chunk) | zero (the paper's: sim_eval.py's run)
+    prog = "-m analysis.prior_eval"
+
+    def policy_class(self) -> type:
+        return PriorZPolicy if self.latent == "prior" else sim_eval.ModelPolicy
 
     def __post_init__(self):
         if self.latent not in ("zero", "prior"):
@@ -51,8 +55,7 @@ class PriorZPolicy(sim_eval.ModelPolicy):
 def main(argv: list[str] | None = None) -> dict | None:
     argv = sys.argv[1:] if argv is None else argv
     cfg = runtime.parse(PriorEvalConfig, argv, doc=__doc__)[0]
-    wrapper = PriorZPolicy if cfg.latent == "prior" else sim_eval.ModelPolicy
-    return sim_eval.run_eval(cfg, argv, wrapper, prog="-m analysis.prior_eval")
+    return sim_eval.run_eval(cfg, argv)
 
 
 if __name__ == "__main__":
