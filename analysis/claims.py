@@ -76,6 +76,10 @@ CLAIMS = (
      "--budget 3h (lambda_KL 10, z dropout 0.5), one run", "Avg", None),
     ("lfm_only_3h", "vanilla_3h", "LFM only (lambda_KL 10, z dropout 0.5) vs the baseline, both --budget 3h, one "
      "seed each", "Avg", ("lfm_only", "vanilla")),
+    # the same LFM-only command on training seed 1 (its saved average): two seeds of one recipe, the seed spread
+    ("lfm_only_3h_ema_s1", "lfm_only_3h_ema", "training seed 1 vs seed 0 of one recipe, LFM only at --budget 3h "
+     "(lambda_KL 10, z dropout 0.5, --ema_decay 0.999): the spread between seeds, not a difference of recipes",
+     "Avg", None),
     ("vanilla_3h_eval_random", "vanilla_1h_eval_random", "--budget 3h vs 1h, the baseline, both evaluated on "
      "layouts=random", "Avg", None),
     ("csd_only_random_1h", "vanilla_random_1h", "CSD without LFM, --budget 1h, layouts=random, lr 3e-4", "Avg",
