@@ -315,7 +315,7 @@ def test_two_steps_then_resume_matches_four_straight(tiny_ds, trained, tmp_path)
         csd.main(_flags(tiny_ds, tmp_path / "none.ckpt", 2, "--resume", "true"))
 
 
-def test_dtype_picks_the_autocast_and_bf16_trains_on_cpu(tiny_ds, trained, tmp_path, capsys, monkeypatch):
+def test_dtype_picks_the_autocast_and_bf16_trains_on_cpu(tiny_ds, tmp_path, capsys, monkeypatch):
     cpu = torch.device("cpu")
     assert runtime.use_bf16("auto", cpu) == runtime.cpu_bf16_matmul()  # AMX / AVX-512 BF16 only
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True)
@@ -328,7 +328,8 @@ def test_dtype_picks_the_autocast_and_bf16_trains_on_cpu(tiny_ds, trained, tmp_p
     csd.main(_flags(tiny_ds, tmp_path / "bf16.ckpt", 4, "--dtype", "bf16"))
     assert "bf16 autocast" in capsys.readouterr().out
     assert json.loads((tmp_path / "bf16.ckpt" / "csd_config.json").read_text())["precision"] == "bf16"
-    fp32, bf16 = _losses(trained), _losses(tmp_path / "bf16.ckpt")
+    csd.main(_flags(tiny_ds, tmp_path / "fp32.ckpt", 4, "--dtype", "fp32"))  # auto may be either on this CPU
+    fp32, bf16 = _losses(tmp_path / "fp32.ckpt"), _losses(tmp_path / "bf16.ckpt")
     assert len(bf16) == 4 and all(np.isfinite(bf16))
     assert bf16 != fp32  # the autocast was on: bf16 rounding changes the losses ...
     np.testing.assert_allclose(bf16, fp32, rtol=0.05)  # ... of the same batches, a little
