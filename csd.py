@@ -22,8 +22,8 @@ Presets: the fields' defaults are App. A.1 (`paper`). `--preset auto` (default) 
 `paper` otherwise. `tiny` is a CPU budget and prints what it changes at start: 3,000 steps, batch 16, lr 3e-4 with
 100 warmup steps and cosine decay to 10 %, the vision tower trained (a random-init tower has nothing to preserve),
 half of the training samples on App. B's eval prompt (a student with no language pretraining does not carry a
-label from one prompt to another), the curve every 500 steps on 128 + 128 frames. `tiny_1h` is the same with
-12,000 steps. `--smoke`: a few steps in seconds, then save. Why each change: docs/EXPERIMENTS.md. Training runs
+label from one prompt to another), the curve every 500 steps on 128 + 128 frames. `--budget 1h` (tiny only, as in
+lfm.py) gives it 12,000 steps. `--smoke`: a few steps in seconds, then save. Why each change: docs/EXPERIMENTS.md. Training runs
 under bf16 autocast on CUDA and on a CPU with bf16 matmuls (runtime.use_bf16, shared with lfm.py), in fp32
 otherwise; csd_config.json records which; the curve runs in fp32.
 
@@ -40,7 +40,7 @@ without padding the training prompt's rows to App. B's longer prompt).
 
     python csd.py                                   # oracle labels -> tiny student -> csd.ckpt/
     python csd.py --smoke                           # a few steps, seconds
-    python csd.py --preset tiny_1h                  # the longer CPU budget (about 50 CPU-minutes)
+    python csd.py --budget 1h                       # the longer CPU budget (about 50 CPU-minutes)
     python -m analysis.csd_eval --ckpt csd.ckpt     # App. B diagnostics -> runs/csd_eval/
     python csd.py --dataset HuggingFaceVLA/libero --max_episodes 100 --teacher Qwen/Qwen3-VL-4B-Instruct \\
         --vlm HuggingFaceTB/SmolVLM2-256M-Video-Instruct  # paper scale
@@ -93,7 +93,8 @@ def parse_label(text: str) -> str | None:
 # ----------------------------------------------------------------------------- config
 @dataclass
 class CSDConfig:
-    preset: str = "auto"  # auto (tiny for --vlm tiny, else paper) | tiny | tiny_1h | paper
+    preset: str = "auto"  # auto (tiny for --vlm tiny, else paper) | tiny | paper
+    budget: str = "default"  # named budget for the tiny preset on the 2-core CPU: default (3,000 steps) | 1h (12,000)
     vlm: str = "tiny"  # student: "tiny" (or tiny64 ..., backbone.TINY_GEOMETRIES) or a SmolVLM hub id / folder (paper: SmolVLM2-256M)
     pretrained: bool = True  # false: random weights from the student's config, hub processor or a stand-in (offline shape check)
     dataset: str = record.DEFAULT_DATASET  # LeRobot dataset folder or hub id (the default is recorded if missing)
@@ -162,10 +163,8 @@ PRESETS = {  # each lists only what it changes from the fields' defaults (App. A
     "tiny": {"steps": 3000, "batch_size": 16, "lr": 3e-4, "warmup_steps": 100, "schedule": "cosine",
              "freeze_vision": False, "save_every": 1000, "eval_prompt_frac": 0.5, "eval_every": 500,
              "eval_every_frames": 128},
-    "tiny_1h": {"steps": 12000, "batch_size": 16, "lr": 3e-4, "warmup_steps": 100, "schedule": "cosine",
-                "freeze_vision": False, "save_every": 2000, "eval_prompt_frac": 0.5, "eval_every": 500,
-                "eval_every_frames": 128},
 }
+BUDGETS = {"default": {}, "1h": {"steps": 12000, "save_every": 2000}}  # named CPU budgets of the tiny preset
 SMOKE = {"steps": 4, "batch_size": 2, "warmup_steps": 0, "save_every": 4, "log_every": 1, "eval_every": 4,
          "eval_every_frames": 4, "eval_max_new_tokens": 3}  # --smoke: on top of the preset, unless a flag says otherwise
 
@@ -178,10 +177,13 @@ def auto_preset(given: dict) -> str:
 def parse_config(argv=None, cls=None, doc: str = __doc__, presets=PRESETS) -> tuple[CSDConfig, dict]:
     """CSDConfig (or a subclass: analysis/csd_eval.py's) from flat flags; the preset fills what was not given."""
     cfg, given = runtime.parse(cls or CSDConfig, argv, presets, doc, preset_of=auto_preset)
-    if cfg.smoke:
-        say = print if int(os.environ.get("RANK", "0")) == 0 else None
-        cfg = runtime.fill_layers(cfg, {"--smoke": SMOKE}, given, say)
-    return cfg, given
+    if cfg.budget not in BUDGETS:
+        raise SystemExit(f"--budget {cfg.budget!r}: expected one of {', '.join(BUDGETS)}")
+    if cfg.budget != "default" and auto_preset(given) != "tiny":
+        raise SystemExit(f"--budget {cfg.budget}: the named budgets are for the tiny preset on the CPU")
+    say = print if int(os.environ.get("RANK", "0")) == 0 else None
+    layers = {f"budget {cfg.budget}": BUDGETS[cfg.budget], "--smoke": SMOKE if cfg.smoke else {}}
+    return runtime.fill_layers(cfg, layers, given, say), given
 
 
 # ----------------------------------------------------------------------------- frames and labels

@@ -378,11 +378,17 @@ def test_eval_writes_manifests_and_metrics(trained, tmp_path):
 
 # ----------------------------------------------------------------------------- learning curve
 def test_learning_curve_presets():
-    for argv, every, frames in (([], 500, 128), (["--preset", "tiny_1h"], 500, 128), (["--preset", "paper"], 2000, 200)):
+    for argv, every, frames in (([], 500, 128), (["--budget", "1h"], 500, 128), (["--preset", "paper"], 2000, 200)):
         cfg, _ = csd.parse_config(argv)
         assert (cfg.eval_every, cfg.eval_every_frames) == (every, frames), argv
+    assert csd.parse_config(["--budget", "1h"])[0].steps == 12000 and csd.parse_config([])[0].steps == 3000
+    assert csd.parse_config(["--budget", "1h", "--steps", "500"])[0].steps == 500  # a flag beats the budget
     with pytest.raises(SystemExit):
         csd.parse_config(["--eval_every", "-1"])
+    with pytest.raises(SystemExit, match="--budget '3h': expected one of default, 1h"):
+        csd.parse_config(["--budget", "3h"])
+    with pytest.raises(SystemExit, match="for the tiny preset"):
+        csd.parse_config(["--preset", "paper", "--budget", "1h"])
 
 
 def test_image_only_has_no_learning_curve(tiny_ds):
