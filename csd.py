@@ -23,9 +23,9 @@ Presets: the fields' defaults are App. A.1 (`paper`). `--preset auto` (default) 
 100 warmup steps and cosine decay to 10 %, the vision tower trained (a random-init tower has nothing to preserve),
 half of the training samples on App. B's eval prompt (a student with no language pretraining does not carry a
 label from one prompt to another), the curve every 500 steps on 128 + 128 frames. `--budget 1h` (tiny only, as in
-lfm.py) gives it 12,000 steps. `--smoke`: a few steps in seconds, then save. Why each change: docs/EXPERIMENTS.md. Training runs
-under bf16 autocast on CUDA and on a CPU with bf16 matmuls (runtime.use_bf16, shared with lfm.py), in fp32
-otherwise; csd_config.json records which; the curve runs in fp32.
+lfm.py) gives it 12,000 steps. `--smoke`: a few steps in seconds, then save. Why each change: docs/EXPERIMENTS.md.
+Training runs under bf16 autocast on CUDA and on a CPU with bf16 matmuls (runtime.use_bf16, shared with lfm.py),
+in fp32 otherwise; csd_config.json records which; the curve runs in fp32.
 
 Choices where the paper is silent (the teacher's are in xsvla/teacher.py): the teacher labels only the frames CSD
 uses (training frames at the stride, every held-out frame); the training prompt is "The robot needs to
