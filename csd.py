@@ -93,51 +93,63 @@ def parse_label(text: str) -> str | None:
 # ----------------------------------------------------------------------------- config
 @dataclass
 class CSDConfig:
+    """Stage 1's flags. Every default is the paper's value (App. A.1, App. B), or where it is silent the named
+    source's; a preset (PRESETS) lists what it changes."""
+    # what to train
     preset: str = "auto"  # auto (tiny for --vlm tiny, else paper) | tiny | paper
-    budget: str = "default"  # named budget for the tiny preset on the 2-core CPU: default (3,000 steps) | 1h (12,000)
-    vlm: str = "tiny"  # student: "tiny" (or tiny64 ..., backbone.TINY_GEOMETRIES) or a SmolVLM hub id / folder (paper: SmolVLM2-256M)
-    pretrained: bool = True  # false: random weights from the student's config, hub processor or a stand-in (offline shape check)
+    vlm: str = "tiny"  # student: "tiny" (or tiny64 ..., backbone.TINY_GEOMETRIES) or a SmolVLM hub id / folder
+    #                    (the paper preset: SmolVLM2-256M)
+    pretrained: bool = True  # false: random weights from the student's config, with the hub processor or a
+    #                          stand-in (the offline shape check)
+    image_only: bool = False  # the "image-only pretrain" ablation (no instruction, no position labels)
+    # data
     dataset: str = record.DEFAULT_DATASET  # LeRobot dataset folder or hub id (the default is recorded if missing)
     image_key: str = lerobot.LIBERO_IMAGE_KEYS[0]  # the camera the teacher and student see (agentview)
+    max_episodes: int = 0  # use the first N episodes (0 = all; the paper labels 100 LIBERO episodes)
+    holdout_frac: float = 0.2  # last 20 % of the episodes held out (App. A.1: 0-79 / 80-99)
+    frame_stride: int = 5  # every 5th frame of the training episodes (App. A.1)
+    # teacher and labels (§Stage 1)
     teacher: str = "oracle"  # oracle | a Qwen3-VL hub id or folder
     teacher_noise: float = 0.0  # oracle only: fraction of labels replaced by a wrong one
     teacher_batch: int = 8  # teacher generation batch
     labels: str = ""  # label store path ("" = <dataset>/annotations/<teacher>.parquet)
     min_confidence: float = 0.5  # accept an annotation iff c >= this (App. A.1: 0.5)
-    max_episodes: int = 0  # use the first N episodes (0 = all; the paper labels 100 LIBERO episodes)
-    holdout_frac: float = 0.2  # last 20 % of the episodes held out (App. A.1: 0-79 / 80-99)
-    frame_stride: int = 5  # every 5th frame of the training episodes (App. A.1)
+    # loss and augmentation
     weight_cap: float = 10.0  # cap of the sqrt inverse-frequency weight (App. A.1: 10)
+    label_smoothing: float = 0.1  # on the label-token cross-entropy (App. A.1)
     flip_prob: float = 0.5  # horizontal flip with label swap (App. A.1: 0.5)
     jitter: bool = True  # photometric jitter: brightness, contrast, saturation, hue, sharpness (App. A.1)
-    image_only: bool = False  # the "image-only pretrain" ablation (no instruction, no position labels)
     eval_prompt_frac: float = 0.0  # share of training samples on App. B's eval prompt instead (paper 0; tiny 0.5)
-    label_smoothing: float = 0.1  # on the label-token cross-entropy (App. A.1)
+    # optimisation
+    budget: str = "default"  # named budget for the tiny preset on the 2-core CPU: default (3,000 steps) | 1h (12,000)
+    steps: int = 10_000  # optimisation steps (App. A.1; tiny 3,000)
+    batch_size: int = 4  # per process (App. A.1; tiny 16)
     lr: float = 1e-4  # AdamW learning rate (App. A.1; tiny 3e-4)
     weight_decay: float = 1e-2  # AdamW weight decay (App. A.1)
-    batch_size: int = 4  # per process (App. A.1; tiny 16)
     grad_clip: float = 10.0  # max grad norm (App. A.1)
-    steps: int = 10_000  # optimisation steps (App. A.1; tiny 3,000)
     warmup_steps: int = 0  # linear warmup (paper none; tiny 100)
     schedule: str = "constant"  # constant (paper) | cosine (to 10 % of lr at the last step; tiny) after warmup
     freeze_vision: bool = True  # freeze the vision encoder (App. A.1); the tiny presets train it
     image_size: int = 0  # student image size (0 = the model's own)
-    save_every: int = 2000  # checkpoint interval in steps (App. A.1)
-    log_every: int = 25  # metrics.jsonl interval (steps)
+    # learning curve (App. B's scoring)
     eval_every: int = 2000  # learning curve: held-out / training accuracy every N steps and at the last (0 = off)
     eval_every_frames: int = 200  # learning curve: frames per sample (held-out and training; tiny presets 128)
+    eval_prompt: str = "paper"  # learning curve: paper (App. B eval prompt) | train (the training prompt)
+    eval_batch: int = 8  # generation batch (App. B: 8)
+    eval_max_new_tokens: int = 16  # greedy new tokens (App. B: 16)
+    natural_size: int = 500  # natural manifest size (App. B: 500)
+    natural_seed: int = 42  # natural manifest seed (App. B: 42)
+    # checkpoints and logs
     out: str = "csd.ckpt"  # output checkpoint folder (Hugging Face layout)
+    save_every: int = 2000  # checkpoint interval in steps (App. A.1)
+    log_every: int = 25  # metrics.jsonl interval (steps)
+    # run control
     resume: bool = False  # continue from --out's training state
     stop_after: int = 0  # stop (and save) once this step is reached, as if interrupted; 0 = run to `steps`
     smoke: bool = False  # a few steps with tiny batches (seconds), then save: for tests and quick checks
     seed: int = 0  # sampling, augmentation and init seed
     device: str = "auto"  # auto | cpu | cuda
     dtype: str = "auto"  # auto | fp32 | bf16 (training autocast); auto = bf16 on cuda and on a CPU with bf16 matmuls
-    eval_prompt: str = "paper"  # learning curve: paper (App. B eval prompt) | train (the training prompt)
-    eval_batch: int = 8  # generation batch (App. B: 8)
-    eval_max_new_tokens: int = 16  # greedy new tokens (App. B: 16)
-    natural_size: int = 500  # natural manifest size (App. B: 500)
-    natural_seed: int = 42  # natural manifest seed (App. B: 42)
 
     def __post_init__(self):
         if self.preset not in PRESETS and self.preset != "auto":

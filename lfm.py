@@ -50,8 +50,7 @@ Choices where the paper is silent (named, with their source):
   weights (make_ema: torch's AveragedModel, decay min(d, (1 + n) / (10 + n)) after n updates, TensorFlow's rule),
   which sim_eval.py then loads and the held-out diagnostic scores (eval_*; the trained weights as eval_raw_*);
   the trained weights live in the training state, so --resume continues them exactly.
-- no image augmentation by default (SmolVLA's; the paper names none for stage 2). `--random_shift N`
-  moves each training image by up to N px (augment.random_shift, DrQ's), a study flag.
+- no image augmentation (SmolVLA's; the paper names none for stage 2).
 """
 import contextlib
 import dataclasses
@@ -71,7 +70,7 @@ from tqdm import tqdm
 import data
 import model
 from sim import record
-from xsvla import augment, lerobot, runtime
+from xsvla import lerobot, runtime
 
 # ----------------------------------------------------------------------------- config
 PAPER_STEPS, PAPER_KL_WARMUP = 160_000, 10_000  # App. A.2
@@ -81,12 +80,9 @@ def _kl_warmup_ratio(cfg) -> int:
     return max(1, round(cfg.steps * PAPER_KL_WARMUP / PAPER_STEPS))
 
 
-# Each preset lists only what it changes from TrainConfig's defaults (the paper's, App. A.2 / SmolVLA); a value may be
-# a function of the config resolved so far. tiny is sized for <= 45 min on a 2-core CPU (docs/MEASUREMENTS.md); its
-# kl_weight is the paper preset's. Its peak lr 1e-3 (cosine to 1e-4) won a three-point sweep on one suite and, on
-# the full suite, doubled the vanilla row and lifted XS-VLA from 11 % to 16.5 % against 3e-4 (docs/EXPERIMENTS.md).
-# It decodes in the training process and gives every core to torch: with one loader worker beside one thread the
-# step ran at 44 samples/s, with two threads and none at 80 (docs/MEASUREMENTS.md).
+# Each preset lists only what it changes from TrainConfig's defaults (the paper's); a value may be a function of the
+# config resolved so far. tiny is the embedded default, sized for the 2-core CPU (docs/MEASUREMENTS.md; its lr and
+# loader choices are measured in docs/EXPERIMENTS.md, "Stage 2"); its kl_weight is the paper preset's.
 PRESETS = {
     "paper": {},
     "tiny": dict(steps=3000, lr=1e-3, min_lr=1e-4, warmup_steps=100, weight_decay=1e-2,
@@ -100,34 +96,40 @@ SMOKE = dict(steps=4, batch_size=2, warmup_steps=2, eval_every=2, eval_batches=1
 
 @dataclass
 class TrainConfig:
+    """Stage 2's flags. Every default is the paper's value (App. A.2) or, where the paper is silent, the named
+    source's (SmolVLA's for the optimiser, ACT's for lambda_KL); a preset (PRESETS) lists what it changes."""
+    # what to train
     preset: str = "tiny"  # model and training preset: tiny (the embedded default; it prints what it changes) | paper
     init: str = "none"  # stage-1 checkpoint folder (csd.ckpt/) whose backbone initialises the VLM, or "none"
     no_latent: bool = False  # "w/o LFM": no CVAE, no z token (standard SmolVLA flow matching)
+    # data
     dataset: str = record.DEFAULT_DATASET  # LeRobot dataset folder or hub id; the embedded one is recorded if missing
     image_keys: str = ",".join(lerobot.LIBERO_IMAGE_KEYS)  # comma-separated camera features, in model order
     state_key: str = lerobot.STATE_KEY  # proprioceptive state feature
     action_key: str = lerobot.ACTION_KEY  # action feature
     holdout_frac: float = 0.1  # last fraction of episodes held out for the z = 0 diagnostic (0: none)
-    out: str = "lfm.ckpt"  # checkpoint folder (written atomically)
-    metrics: str = ""  # metrics.jsonl path; "" = <out>.metrics.jsonl beside out (as csd.py), copied into each checkpoint
+    # optimisation
     budget: str = "default"  # named budget for the tiny preset on the 2-core CPU: default (3,000 steps) | 1h | 3h
     steps: int = PAPER_STEPS  # optimiser steps in total (App. A.2: 160,000)
-    stop_after: int = 0  # stop (and save) once this step is reached, as if interrupted; 0 = run to `steps`
     batch_size: int = 32  # per process [silent; SmolVLA 32]
     lr: float = 1e-4  # peak learning rate [silent; SmolVLA 1e-4]
     min_lr: float = 2.5e-6  # lr at the last step, the cosine floor [silent; SmolVLA 2.5e-6]
     warmup_steps: int = 1000  # linear lr warmup [silent; SmolVLA 1,000]
     weight_decay: float = 1e-10  # AdamW weight decay [silent; SmolVLA 1e-10]
     grad_clip: float = 10.0  # max global grad norm [silent; SmolVLA 10]
-    flow_samples: int = 1  # (tau, eps) draws per encoded prefix, loss their mean (XSVLA.forward) [silent; SmolVLA 1]
-    random_shift: int = 0  # stage-2 image augmentation: random shift of up to N px per image (paper silent, SmolVLA 0)
-    kl_weight: float = 10.0  # lambda_KL after warmup [silent; ACT's 10; at 3e-3 the latent may leak the chunk]
-    kl_warmup_steps: int = PAPER_KL_WARMUP  # lambda_KL linear warmup from 0 (App. A.2: 10,000)
     ema_decay: float = 0.0  # >0: save and evaluate an exponential moving average of the weights with this decay
     #                         (ema_decay_at); the raw weights train and resume [silent; 0 = none, as SmolVLA]
+    # latent
+    kl_weight: float = 10.0  # lambda_KL after warmup [silent; ACT's 10; at 3e-3 the latent may leak the chunk]
+    kl_warmup_steps: int = PAPER_KL_WARMUP  # lambda_KL linear warmup from 0 (App. A.2: 10,000)
+    # evaluation and checkpoints
     eval_every: int = 5000  # held-out z / z = 0 diagnostic interval (steps)
     eval_batches: int = 8  # held-out batches per diagnostic
     save_every: int = 10_000  # checkpoint interval (steps)
+    out: str = "lfm.ckpt"  # checkpoint folder (written atomically)
+    metrics: str = ""  # metrics.jsonl path; "" = <out>.metrics.jsonl beside out (as csd.py), copied into each checkpoint
+    # run control
+    stop_after: int = 0  # stop (and save) once this step is reached, as if interrupted; 0 = run to `steps`
     num_workers: int = 4  # DataLoader worker processes decoding images
     threads: int = 0  # torch threads per training process on CPU; 0 = cores / processes - workers, at least 1
     seed: int = 0  # data order and model noise
@@ -136,6 +138,7 @@ class TrainConfig:
     resume: bool = False  # continue from the checkpoint in --out (same data order)
     smoke: bool = False  # a few steps with tiny batches (seconds), for tests and quick checks
     diagnose: bool = False  # no training: the held-out z diagnostic of --out's checkpoint, printed as one JSON line
+    prog = "lfm.py"  # the script its checkpoints' command names (a class attribute, not a flag)
 
     def __post_init__(self):
         if self.preset not in PRESETS:
@@ -144,14 +147,29 @@ class TrainConfig:
             raise ValueError(f"--device {self.device!r}: expected auto, cpu or cuda")
         if self.dtype not in ("auto", "fp32", "bf16"):
             raise ValueError(f"--dtype {self.dtype!r}: expected auto, fp32 or bf16")
-        if self.random_shift < 0:
-            raise ValueError(f"--random_shift {self.random_shift}: expected a number of pixels >= 0")
         if not 0.0 <= self.holdout_frac < 1.0:
             raise ValueError(f"--holdout_frac {self.holdout_frac}: expected a value in [0, 1)")
-        if self.flow_samples < 1:
-            raise ValueError(f"--flow_samples {self.flow_samples}: expected a positive integer")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"--ema_decay {self.ema_decay}: expected a value in [0, 1) (0: no averaging)")
+
+    def objective(self, policy) -> torch.nn.Module:
+        """What each step calls as net(batch, kl_weight=...) -> (loss, metrics): the policy itself, whose forward is
+        the paper's loss. A study's config subclass returns a wrapper around it (analysis/train_studies.py)."""
+        return policy
+
+    @classmethod
+    def from_args(cls, argv=None) -> tuple["TrainConfig", dict]:
+        """Flat flags from the config's fields and from model.XSVLAConfig -> (the resolved config, the model flags
+        given). The preset, budget and --smoke fill what the command line did not give, and say what they change;
+        model flags default to the model preset's values."""
+        cfg, given = runtime.parse(cls, argv, doc=sys.modules[cls.__module__].__doc__ or "", also=model.XSVLAConfig,
+                                   also_skip=MODEL_FLAGS_SKIP)
+        train = {f.name for f in fields(cls)}
+        try:
+            cfg = cfg.resolved({k for k in given if k in train}, print if int(os.environ.get("RANK", "0")) == 0 else None)
+        except ValueError as e:
+            raise SystemExit(f"{cls.prog}: {e}") from None
+        return cfg, {k: v for k, v in given.items() if k not in train}
 
     def layers(self) -> dict:
         """What fills the fields not given, later layers winning: the preset, the named budget, --smoke."""
@@ -165,7 +183,7 @@ class TrainConfig:
     def resolved(self, given=None, say=None) -> "TrainConfig":
         """The layers fill every field the command line did not give (given: the flag names; None = every field
         that differs from its default, for configs built in code); say(line) reports each layer's changes."""
-        defaults = {f.name: f.default for f in fields(TrainConfig)}
+        defaults = {f.name: f.default for f in fields(self)}
         given = {k for k, v in dataclasses.asdict(self).items() if v != defaults[k]} if given is None else set(given)
         cfg = runtime.fill_layers(self, self.layers(), given, say)
         for k in ("steps", "batch_size", "eval_every", "eval_batches", "save_every"):
@@ -175,19 +193,6 @@ class TrainConfig:
 
 
 MODEL_FLAGS_SKIP = {"use_latent", "state_dim", "action_dim", "num_cameras"}  # set from --no_latent and the dataset
-
-
-def parse_args(argv=None) -> tuple[TrainConfig, dict]:
-    """Flat flags from TrainConfig and from model.XSVLAConfig -> (the resolved TrainConfig, the model flags given).
-    The preset, budget and --smoke fill what the command line did not give, and say what they change; model flags
-    default to the model preset's values."""
-    cfg, given = runtime.parse(TrainConfig, argv, doc=__doc__, also=model.XSVLAConfig, also_skip=MODEL_FLAGS_SKIP)
-    train = {f.name for f in fields(TrainConfig)}
-    try:
-        cfg = cfg.resolved({k for k in given if k in train}, print if int(os.environ.get("RANK", "0")) == 0 else None)
-    except ValueError as e:
-        raise SystemExit(f"lfm.py: {e}") from None
-    return cfg, {k: v for k, v in given.items() if k not in train}
 
 
 # ----------------------------------------------------------------------------- schedules (pure)
@@ -438,8 +443,9 @@ def train(cfg: TrainConfig, run: Run, stop: int, rank: int, world: int) -> dict:
     save_every and at the end; Ctrl-C or SIGTERM saves the finished steps first. Rank 0 logs and writes; every rank
     trains its slice of the batch. -> {"step", "time", "wait", "samples"} (seconds in steps, in data, frames)."""
     policy, opt, device = run.policy, run.optimizer, run.device
-    net = policy if world == 1 else torch.nn.parallel.DistributedDataParallel(
-        policy, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
+    net = cfg.objective(policy)
+    net = net if world == 1 else torch.nn.parallel.DistributedDataParallel(
+        net, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
     params = [p for p in policy.parameters() if p.requires_grad]
     sampler = runtime.StepBatchSampler(len(run.train_ds), cfg.batch_size, cfg.seed, run.start, stop, rank, world)
     loader = iter(runtime.make_loader(run.train_ds, sampler, cfg.num_workers, device))
@@ -459,11 +465,10 @@ def train(cfg: TrainConfig, run: Run, stop: int, rank: int, world: int) -> dict:
             klw = kl_weight_at(step, cfg.kl_weight, cfg.kl_warmup_steps)
             for g in opt.param_groups:
                 g["lr"] = lr
-            # forward (tau, eps, z and any augmentation drawn from this step's seed), backward, clipped update
+            # forward (tau, eps and z drawn from this step's seed), backward, clipped update
             torch.manual_seed(runtime.step_seed(cfg.seed, step, rank))
-            batch["images"] = augment.random_shift(batch["images"], cfg.random_shift)
             with run.autocast():
-                loss, m = net(batch, kl_weight=klw, flow_samples=cfg.flow_samples)
+                loss, m = net(batch, kl_weight=klw)
             vals = torch.stack([loss.detach().float(), m["flow_loss"].detach().float(),
                                 m["kl"].detach().float() if "kl" in m else torch.zeros((), device=loss.device)])
             if world > 1:
@@ -604,14 +609,19 @@ def diagnose(cfg: TrainConfig, overrides: dict) -> dict:
 
 
 def main(argv=None):
-    """Stage 2 as the flags say; the command line is saved with the checkpoint."""
-    cfg, overrides = parse_args(argv)
+    """Stage 2 as the flags say."""
+    cfg, overrides = TrainConfig.from_args(argv)
+    return run_training(cfg, overrides, argv)
+
+
+def run_training(cfg: TrainConfig, overrides: dict, argv=None) -> dict:
+    """Train (or with --diagnose score) as cfg says; the command line is saved with the checkpoint."""
     if cfg.diagnose:
         return diagnose(dataclasses.replace(cfg, resume=True), overrides)
     rank, world, device = runtime.init_distributed(cfg.device, cfg.threads, cfg.num_workers)
     try:
         with runtime.sigterm_as_interrupt():
-            run = setup(cfg, overrides, rank, world, device, runtime.command_line("lfm.py", argv))
+            run = setup(cfg, overrides, rank, world, device, runtime.command_line(cfg.prog, argv))
             stop = min(cfg.steps, cfg.stop_after) if cfg.stop_after else cfg.steps
             if run.start >= stop:
                 print(f"{cfg.out} is already at step {run.start} (>= {stop}); nothing to do")

@@ -298,12 +298,6 @@ class Prefix(NamedTuple):
     next_pos: torch.Tensor  # (B,) first rotary position of the suffix
 
 
-def repeat_prefix(p: Prefix, k: int) -> Prefix:
-    """Each sample's prefix k times in a row: row b * k + j is sample b."""
-    r = lambda t: t.repeat_interleave(k, 0)
-    return Prefix([(r(key), r(val)) for key, val in p.kv], r(p.pad), r(p.next_pos))
-
-
 # ----------------------------------------------------------------------------------------------- policy
 class XSVLA(nn.Module):
     def __init__(self, cfg: XSVLAConfig, vlm=None, processor=None):
@@ -404,23 +398,19 @@ class XSVLA(nn.Module):
         with torch.autocast(h.device.type, enabled=False):  # action head in fp32
             return self.action_out(h.float())
 
-    def forward(self, batch: dict, kl_weight: float | torch.Tensor = 0.0, eps=None, tau=None, z_mode: str = "posterior",
-                flow_samples: int = 1):
+    def forward(self, batch: dict, kl_weight: float | torch.Tensor = 0.0, eps=None, tau=None, z_mode: str = "posterior"):
         """L = lambda_FM * Huber(v_theta(A_tau, o, z, tau) - u) + lambda_KL * KL(q(z | A, c) || N(0, I))  (§Stage 2)
-        -> (loss, metrics). eps and tau are drawn here unless given (paired diagnostics pass both; then of shape
-        (B * flow_samples, S, A) and (B * flow_samples,)). flow_samples draws of (tau, eps) share each sample's prefix
-        and the flow loss is their mean: the same expectation at lower variance, for the price of the expert alone
-        (the prefix is most of a step). [silent; 1 = one draw per sample, as SmolVLA]"""
+        -> (loss, metrics). eps (B, S, A) and tau (B,) are drawn here unless given (paired diagnostics pass both)."""
         A, pad = batch["actions"], batch["action_is_pad"]  # (B, S, A), (B, S)
-        n = len(A) * flow_samples  # noise and time before z, so that both arms of the ablation draw the same ones
-        eps = self.sample_noise(n, device=A.device) if eps is None else eps  # (B * K, S, A)
-        tau = sample_tau(n, self.cfg, A.device) if tau is None else tau  # (B * K,)
+        eps = self.sample_noise(len(A), device=A.device) if eps is None else eps  # noise and time before z, so that
+        tau = sample_tau(len(A), self.cfg, A.device) if tau is None else tau  # both arms of the ablation draw them
         z, mu, logvar = self.latent(batch, z_mode)  # (B, Z) | None
-        prefix = self.encode_prefix(batch, z)
-        if flow_samples > 1:  # row b * K + k is draw k of sample b
-            A, pad = A.repeat_interleave(flow_samples, 0), pad.repeat_interleave(flow_samples, 0)
-            prefix = repeat_prefix(prefix, flow_samples)
-        A_tau, u = interpolate(eps, A, tau)  # (1 - tau) eps + tau A,  A - eps
+        return self.loss(self.encode_prefix(batch, z), A, pad, eps, tau, mu, logvar, kl_weight)
+
+    def loss(self, prefix: Prefix, A, pad, eps, tau, mu, logvar, kl_weight) -> tuple[torch.Tensor, dict]:
+        """The objective of §Stage 2 on an encoded prefix: A_tau = (1 - tau) eps + tau A, u = A - eps, the Huber flow
+        loss over real (unpadded) steps, and the KL of the posterior (mu, logvar; None without a latent)."""
+        A_tau, u = interpolate(eps, A, tau)
         v = self.velocity(prefix, A_tau, tau)
         l_fm = masked_mean(F.huber_loss(v, u.float(), reduction="none", delta=self.cfg.huber_delta), ~pad)
         l_kl = kl_divergence(mu, logvar) if mu is not None else l_fm.new_zeros(())

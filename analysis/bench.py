@@ -40,6 +40,7 @@ import torch
 
 import csd
 import model as M
+from analysis import train_studies
 from xsvla import backbone, runtime
 
 
@@ -51,7 +52,7 @@ class BenchConfig:
     batch: int = 8            # train-step batch size
     repeats: int = 5          # timed repeats after one warm-up; the median is reported
     train: bool = True        # also time the train step
-    flow_samples: int = 4     # and the fp32 train step with this many (tau, eps) draws per prefix (lfm.py --flow_samples)
+    flow_samples: int = 4     # and the fp32 train step with this many (tau, eps) draws per prefix (analysis/train_studies.py)
     csd: str = ""             # also time a CSD student step for this tiny geometry (csd.py's batch; e.g. tiny64w)
     csd_batch: int = 16       # that step's batch (the tiny CSD presets' 16)
     memory: bool = True       # also the train step at batch 1 and the largest batch that fits, with peak memory
@@ -313,7 +314,8 @@ def main():
         for precision, k in (("fp32", 1), ("bf16", 1), ("fp32", bc.flow_samples)):
             def step():
                 with autocast(precision, device):
-                    loss, _ = policy(batch, kl_weight=1e-3, flow_samples=k)
+                    loss = (policy(batch, kl_weight=1e-3) if k == 1 else
+                            train_studies.flow_draws_loss(policy, batch, 1e-3, k))[0]
                 loss.backward()
                 opt.step()
                 opt.zero_grad(set_to_none=True)

@@ -76,10 +76,10 @@ def test_named_budgets_set_steps_and_the_kl_warmup():
 
 
 def test_bool_flags_parse_as_in_csd_and_bench():
-    assert lfm.parse_args(["--no_latent"])[0].no_latent is True
-    assert lfm.parse_args(["--no_latent", "false"])[0].no_latent is False
+    assert lfm.TrainConfig.from_args(["--no_latent"])[0].no_latent is True
+    assert lfm.TrainConfig.from_args(["--no_latent", "false"])[0].no_latent is False
     assert bench.parse_args(["--train"]).train is True and bench.parse_args(["--train", "0"]).train is False
-    for parse, argv in ((lfm.parse_args, ["--resume", "maybe"]), (lfm.parse_args, ["--freeze_vision", "on"]),
+    for parse, argv in ((lfm.TrainConfig.from_args, ["--resume", "maybe"]), (lfm.TrainConfig.from_args, ["--freeze_vision", "on"]),
                         (bench.parse_args, ["--train", "nope"])):
         with pytest.raises(SystemExit):  # was silently false
             parse(argv)
@@ -143,24 +143,6 @@ def test_no_latent_loss_is_the_flow_loss(dataset, tmp_path):
     assert json.loads((out / "config.json").read_text())["train_config"]["precision"] == auto
     for m in train_lines(out):
         assert m["kl"] == 0.0 and m["loss"] == m["flow_loss"]
-
-
-def test_flow_samples_train_and_are_recorded(dataset, tmp_path):
-    out = tmp_path / "k4.ckpt"
-    run(dataset, out, "--no_latent", "--steps", "2", "--flow_samples", "4")
-    raw = json.loads((out / "config.json").read_text())
-    assert raw["train_config"]["flow_samples"] == 4 and raw["train_config"]["data_layouts"] is None  # not tabletop
-    assert all(math.isfinite(m["flow_loss"]) for m in train_lines(out))
-    with pytest.raises(SystemExit, match="--flow_samples 0: expected a positive integer"):
-        run(dataset, tmp_path / "k0.ckpt", "--flow_samples", "0")
-
-
-def test_random_shift_changes_the_training_images_and_repeats_under_a_seed(dataset, straight, tmp_path):
-    a, b = tmp_path / "a.ckpt", tmp_path / "b.ckpt"
-    for out in (a, b):
-        run(dataset, out, "--random_shift", "3", "--steps", "2")
-    first = [train_lines(o)[0]["loss"] for o in (a, b, straight)]
-    assert first[0] == first[1] != first[2]  # the same draws for a seed; not the unshifted run's loss
 
 
 def test_ctrl_c_saves_and_resume_gives_the_same_losses_as_a_straight_run(dataset, straight, tmp_path, monkeypatch):

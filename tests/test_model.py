@@ -164,20 +164,6 @@ def test_cached_prefix_equals_recomputed_prefix(policy):
 
 
 # --- truncation, freezing, gradients ---------------------------------------------------------------------------
-def test_flow_samples_average_draws_over_one_prefix(policy):
-    """K (tau, eps) draws per encoded prefix: the flow loss is exactly the mean of the K single-draw losses."""
-    policy.eval()
-    batch, K = make_batch(policy, B=2), 3
-    B, S, A = batch["actions"].shape
-    g = torch.Generator().manual_seed(0)
-    eps, tau = torch.randn(B * K, S, A, generator=g), torch.rand(B * K, generator=g)
-    with torch.no_grad():
-        together = policy(batch, eps=eps, tau=tau, z_mode="zero", flow_samples=K)[1]["flow_loss"]
-        apart = [policy(batch, eps=eps[k::K], tau=tau[k::K], z_mode="zero")[1]["flow_loss"] for k in range(K)]
-    torch.testing.assert_close(together, torch.stack(apart).mean(), rtol=1e-5, atol=1e-6)
-    assert not torch.allclose(apart[0], apart[1])  # the draws differ
-
-
 def test_truncation_keeps_exactly_n_layers():
     vlm, _ = backbone.load_vlm("tiny", 64)
     M.truncate_text_layers(vlm, 3)

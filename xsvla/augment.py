@@ -3,7 +3,7 @@
 Stage 1 (Method §Stage 1, App. A.1): horizontal flip (csd.py mirrors the label and the instruction with it) and
 photometric jitter, with no other geometric augmentation; the jitter ranges are lerobot's ImageTransforms
 defaults (the paper names none). Stage 2: none by default, as in SmolVLA (the paper names none);
-`lfm.py --random_shift N` turns on DrQ's random shift, a study flag.
+DrQ's random shift is a study (`python -m analysis.train_studies --random_shift N`).
 """
 import numpy as np
 import torch

@@ -52,8 +52,10 @@ def field_help(cls) -> dict[str, str]:
     """{field: its trailing comment} for a dataclass and its bases (the comments are the flags' help)."""
     out = {}
     for c in reversed(cls.__mro__[:-1]):
-        if dataclasses.is_dataclass(c):
-            out.update(re.findall(r"^    (\w+): [^#\n]*#\s*(.*)$", inspect.getsource(c), re.M))
+        if dataclasses.is_dataclass(c):  # a field's comment and its continuation lines ("#" then an indent)
+            src = inspect.getsource(c)
+            for name, first, more in re.findall(r"^    (\w+): [^#\n]*#\s*(.*)\n((?: +#  +.*\n)*)", src, re.M):
+                out[name] = " ".join([first] + [l.strip().lstrip("#").strip() for l in more.splitlines()])
     return out
 
 
