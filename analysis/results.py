@@ -36,7 +36,7 @@ Choices:
   rate whenever every suite has the same number of episodes, as the protocol gives. Steps/episode are pooled too.
 - Failures are pooled over the suites, as fractions of the failed episodes: tabletop.failure_reason()'s
   wrong_object / nothing_grasped / dropped, and "other" for the rest (other, timeout, sim_error, nonfinite_state).
-- The claim lines (claims.CLAIMS) compare two rows' success and say whether their 95 % intervals overlap; where both
+- The claim lines (results/claims.json, read by analysis/claims.py) compare two rows' success and say whether their 95 % intervals overlap; where both
   sides ran the same episodes (file by file: suite, task, episode seed, init state) they add the episodes won by
   one side only and the exact two-sided McNemar p-value on them. Pooled files count as one sample either way, so
   neither figure holds the seed-to-seed spread of training.
@@ -57,7 +57,7 @@ import statistics
 from dataclasses import dataclass
 from pathlib import Path
 
-from analysis.claims import CLAIMS
+from analysis import claims
 from analysis.csd_report import code, csd_md, pct, table
 from sim.results_format import GRASP_STAGES, NUM, REACHED, check_schema, validate_results, wilson
 from xsvla import runtime
@@ -68,6 +68,7 @@ HEADLINE = {  # file stem -> row label: the anchors, then the paper's ablation o
     "vanilla": "vanilla: no CSD, w/o LFM", "lfm_only": "LFM only", "image_only": "image-only pretraining + LFM",
     "csd_only": "CSD w/o LFM", "xsvla": "XS-VLA: CSD + LFM"}
 VARIANTS = {**HEADLINE, **{f"{k}_random": v for k, v in HEADLINE.items()}}  # and the same rows on layouts=random
+SIM_FOLDERS = ("sim", "studies", "superseded")  # under --results: the sim_eval.py files (results/README.md)
 COLUMNS = ("Spatial", "Object", "Goal", "Long")
 SUFFIX = {"spatial": "Spatial", "object": "Object", "goal": "Goal", "long": "Long", "10": "Long"}  # tabletop_/libero_
 FAILURES = ("wrong_object", "nothing_grasped", "dropped", "other")
@@ -93,6 +94,7 @@ FIG_COLORS = {"anchor": (120, 120, 120), "paper": (228, 26, 28), "other": (55, 1
 class ResultsConfig:
     results: str = "results"  # input folder (sim/, csd/, latent/) and where RESULTS.md and success.png go
     readme: str = "README.md"  # README whose results block is replaced ("" skips)
+    claims: str = "results/claims.json"  # the claim lines to print (the format: analysis/claims.py)
 
 
 @dataclass
@@ -117,9 +119,14 @@ def checked(path: Path, check, what: str):
     return d
 
 
-def load_sim(folder: Path) -> list[Run]:
-    """Known variants in the table's order (not run where the file is missing), then other stems sorted."""
-    files = {p.stem: p for p in sorted(folder.glob("*.json"))} if folder.is_dir() else {}
+def load_sim(*folders: Path) -> list[Run]:
+    """Every *.json under the folders (at any depth), known variants in the table's order (not run where the file is
+    missing), then other stems sorted. A row is its file stem wherever the file lives, so a stem is one file."""
+    files = {}
+    for p in sorted(p for f in folders if f.is_dir() for p in f.rglob("*.json")):
+        if p.stem in files:
+            raise SystemExit(f"{p}: the row {p.stem} is also {files[p.stem]}; a file stem names one row")
+        files[p.stem] = p
     runs = [Run(s, VARIANTS.get(s, s)) for s in [*VARIANTS, *sorted(set(files) - set(VARIANTS))]]
     for r in runs:
         if r.stem in files:
@@ -319,10 +326,16 @@ def mcnemar(b: int, c: int) -> float:
     return min(1.0, 2 * sum(math.comb(n, i) for i in range(min(b, c) + 1)) / 2 ** n) if n else 1.0
 
 
-def claims_md(runs: list[Run]) -> list[str]:
+def load_claims(path: Path) -> list[claims.Claim]:
+    """The claims file (analysis/claims.py's format); a malformed one is one line naming it."""
+    return claims.parse(checked(path, lambda d: claims.parse(d, PAPER_LIBERO), "a claims file"), PAPER_LIBERO)
+
+
+def claims_md(runs: list[Run], claim_list: list[claims.Claim]) -> list[str]:
     files = {r.stem: r.d for r in runs if r.d}
     lines = []
-    for a, b, what, col, pair in CLAIMS:
+    for c in claim_list:
+        a, b, what, col, pair = c.a, c.b, c.measures, c.column, c.paper
         paper = (f"paper, LIBERO: {PAPER_LIBERO[pair[0]][5] - PAPER_LIBERO[pair[1]][5]:+.1f} average" if pair
                  else "not measured in the paper")
         (na, ra, ca), (nb, rb, cb) = claim_side(files, a, col), claim_side(files, b, col)
@@ -431,7 +444,7 @@ def readme_md(runs, results_dir: Path, base: Path) -> str:
         f"[results/RESULTS.md]({link(results_dir / 'RESULTS.md')}).", ""])
 
 
-def render(runs, csd, latent, results_dir: Path, base: Path) -> str:
+def render(runs, csd, latent, claim_list, results_dir: Path, base: Path) -> str:
     """results/RESULTS.md: every table; links relative to base (the folder of the file it goes into)."""
     link = lambda p: Path(os.path.relpath(p, base)).as_posix()
     return "\n".join([
@@ -452,7 +465,7 @@ def render(runs, csd, latent, results_dir: Path, base: Path) -> str:
         "object's base, centred on it; the offset at the first pinch is the eef's horizontal distance from the "
         "object's center (files written since it was recorded).", "", *grasp_md(runs),
         "### Paper, LIBERO — a different benchmark (Tables 1 and 2)", "", *paper_md(),
-        "### Claims, embedded suite against the paper", "", *claims_md(runs),
+        "### Claims, embedded suite against the paper", "", *claims_md(runs, claim_list),
         "### CSD diagnostics (App. B) beside the paper's", "", *csd_md(csd, link),
         "### Latent analysis (not in the paper)", "", *latent_md(latent, link),
         "### How each row was produced", "", *provenance_md(runs, link)])
@@ -515,10 +528,11 @@ def update_readme(path: Path, body: str) -> None:
 def main(argv: list[str] | None = None) -> str:
     cfg = parse_args(argv)
     root = Path(cfg.results)
-    runs, csd, latent = load_sim(root / "sim"), load_csd(root / "csd"), load_latents(root)
+    runs, csd, latent = load_sim(*(root / f for f in SIM_FOLDERS)), load_csd(root / "csd"), load_latents(root)
+    claim_list = load_claims(Path(cfg.claims))
     root.mkdir(parents=True, exist_ok=True)
     success_png(runs, root / "success.png")
-    body = render(runs, csd, latent, root, root)
+    body = render(runs, csd, latent, claim_list, root, root)
     (root / "RESULTS.md").write_text("# Results\n\n" + body)
     print(body)
     print(f"tables -> {root / 'RESULTS.md'}, figure -> {root / 'success.png'}")

@@ -222,6 +222,26 @@ def test_malformed_files_are_one_line_naming_the_file(tree):
         results.main(["--results", str(tree / "results"), "--readme", ""])
 
 
+def test_claims_file_is_read_in_order_and_a_bad_record_named(tree):
+    write(tree / "results/studies/q/a.json", sim_json({"tabletop_spatial": 4}, TRAIN))  # found by stem at any depth
+    write(tree / "results/superseded/q/b.json", sim_json({"tabletop_spatial": 1}, TRAIN))
+    rec = {"a": ["a", "csd_only"], "b": "b", "measures": "pooled a vs b", "column": "Spatial", "paper": None}
+    claims_file = tree / "claims.json"
+    write(claims_file, {"groups": [{"question": "q", "claims": [rec, {**rec, "a": "a", "measures": "a vs b",
+                                                                      "paper": ["csd_only", "vanilla"]}]}]})
+    md = results.main(["--results", str(tree / "results"), "--readme", "", "--claims", str(claims_file)])
+    lines = md.split("### Claims")[1].splitlines()[2:4]
+    assert lines[0] == ("- pooled a vs b ((a + csd_only) - b): +25.0 points Spatial, 35 [18, 57] (7 of 20) vs "
+                        "10 [2, 40], intervals overlap (not measured in the paper)")
+    assert lines[1].startswith("- a vs b (a - b): +30.0 points Spatial") and lines[1].endswith("(paper, LIBERO: +6.0 average)")
+    write(claims_file, {"groups": [{"question": "q", "claims": [rec, {**rec, "column": "avg"}]}]})
+    with pytest.raises(SystemExit, match=r"claims.json: not a claims file \(groups\[0\].claims\[1\]: column 'avg'"):
+        results.main(["--results", str(tree / "results"), "--readme", "", "--claims", str(claims_file)])
+    write(tree / "results/sim/b.json", sim_json({"tabletop_spatial": 1}, TRAIN))  # one stem, two files
+    with pytest.raises(SystemExit, match="the row b is also"):
+        results.main(["--results", str(tree / "results"), "--readme", ""])
+
+
 def test_readme_block_replaced_rest_unchanged(tree, capsys):
     readme = tree / "README.md"
     head, tail = "# XS-VLA\n\nintro\n", "\n## After\n\noutro\n"
