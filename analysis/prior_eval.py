@@ -10,7 +10,7 @@ point). The results JSON records "latent" in its "eval" flags; sim_eval.py's res
 analysis/results.py's tables read it as they read sim_eval.py's own, and the files written when this was
 `sim_eval.py --latent prior` the same way.
 
-    python -m analysis.prior_eval --ckpt lfm.ckpt --workers 2 --json results/sim/lfm_zprior.json
+    python -m analysis.prior_eval --ckpt lfm.ckpt --workers 2 --json results/studies/zprior/lfm_zprior.json
     python -m analysis.prior_eval --ckpt runs/spatial100.ckpt --suite tabletop_spatial --demo_layouts demos/spatial100
 """
 import sys

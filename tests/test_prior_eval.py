@@ -49,7 +49,7 @@ def test_runs_sim_evals_protocol_and_its_results_tabulate(tmp_path, tiny_ckpt):
     assert out["config"]["eval"]["latent"] == "prior" and "latent" not in paper["config"]["eval"]
     assert out["config"]["command"].startswith("python -m analysis.prior_eval --ckpt")
     results_format.validate_results(json.loads((tmp_path / "sim/prior.json").read_text()))
-    older = ROOT / "results/sim/spatial100_aim4_6k_tiny64wxsvla_zprior.json"  # written by sim_eval.py --latent prior
+    older = ROOT / "results/superseded/spatial100/spatial100_aim4_6k_tiny64wxsvla_zprior.json"  # written by sim_eval.py --latent prior
     (tmp_path / "sim/older.json").write_text(older.read_text())
     runs = {r.stem: r for r in results.load_sim(tmp_path / "sim")}
     assert {"prior", "older"} <= set(runs) and json.loads(older.read_text())["config"]["eval"]["latent"] == "prior"
