@@ -2,9 +2,9 @@
 episodes.
 
 Two manifests of held-out frames (natural: 500 frames, default_rng(42); balanced: 100 per class with >= 100
-frames, default_rng(43)), saved to `--eval_out` and reused when they exist there, so every model is scored on
-the same frames; greedy generation (16 new tokens, batch 8) read by the leading-label parser (csd.parse_label);
-micro / macro accuracy, per-class and per-task accuracy, accuracy by the target's distance to the grid lines
+frames, default_rng(43)), saved to `--eval_out` and reused when they exist there (or a pointer there names a
+shared copy: read_manifests), so every model is scored on the same frames; greedy generation (16 new tokens,
+batch 8) read by the leading-label parser (csd.parse_label); micro / macro accuracy, per-class and per-task accuracy, accuracy by the target's distance to the grid lines
 and, for two-step instructions, by step (step_switch: where the target jumps to the second object),
 prediction distribution and confusion against the majority-class baseline and a model B: the untrained model
 (the base `--vlm`; tiny: the same seeded random init), or `--compare`'s checkpoint, with a paired comparison
@@ -59,11 +59,29 @@ def make_manifests(ds, held: list[tuple[int, str]], cfg) -> dict[str, list[dict]
     return {"natural": natural_manifest(ds, held, cfg), "balanced": balanced}
 
 
+def read_manifests(path: Path) -> dict:
+    """A saved manifests.json: {"dataset", "num_frames", "manifests"}, or a pointer {"dataset", "num_frames",
+    "same_as": path relative to its folder} to a shared copy of the same frames (results/csd/shared_manifests/:
+    runs scored on one recording keep one copy); the pointer's dataset and frame count must be the copy's."""
+    saved = json.loads(path.read_text())
+    if "same_as" not in saved:
+        return saved
+    shared = path.parent / saved["same_as"]
+    if not shared.is_file():
+        raise SystemExit(f"{path}: same_as {saved['same_as']} is not a file (looked for {shared})")
+    copy = json.loads(shared.read_text())
+    if (copy.get("dataset"), copy.get("num_frames")) != (saved.get("dataset"), saved.get("num_frames")):
+        raise SystemExit(f"{path}: names {saved.get('dataset')} ({saved.get('num_frames')} frames) but its same_as "
+                         f"{shared} holds {copy.get('dataset')} ({copy.get('num_frames')} frames)")
+    return copy
+
+
 def load_manifests(ds, held, cfg: DiagnosticsConfig, folder: Path) -> dict[str, list[dict]]:
-    """The saved manifests in folder (so every model is scored on the same frames), else new ones, saved."""
+    """The saved manifests in folder (so every model is scored on the same frames), else new ones, saved (over a
+    pointer to a shared copy, never into the copy)."""
     path = folder / "manifests.json"
     if path.exists():
-        saved = json.loads(path.read_text())
+        saved = read_manifests(path)
         if saved.get("dataset") == str(ds.root) and saved.get("num_frames") == len(ds):
             print(f"eval: reusing manifests {path}")
             return saved["manifests"]

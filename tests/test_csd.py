@@ -17,6 +17,8 @@ from analysis import csd_eval
 from sim import record
 from xsvla import backbone, lerobot, runtime, teacher
 
+ROOT = Path(__file__).resolve().parents[1]
+
 
 # ----------------------------------------------------------------------------- fixtures
 TWO_STEP = "pick up the red cube and then push the red cube"  # the last (held-out) episode's: csd_eval's steps
@@ -335,6 +337,29 @@ def test_dtype_picks_the_autocast_and_bf16_trains_on_cpu(tiny_ds, tmp_path, caps
     np.testing.assert_allclose(bf16, fp32, rtol=0.05)  # ... of the same batches, a little
     with pytest.raises(SystemExit, match="--dtype fp16"):
         csd.parse_config(["--dtype", "fp16"])
+
+
+def test_saved_manifests_follow_a_pointer_to_their_shared_copy(tmp_path):
+    for p in sorted((ROOT / "results/csd").glob("*/manifests.json")):  # the committed runs: each resolves
+        assert set(csd_eval.read_manifests(p)["manifests"]) == {"natural", "balanced"}, p
+    shared = {"dataset": "demos/x", "num_frames": 7, "manifests": {"natural": [{"index": 3}], "balanced": []}}
+    (tmp_path / "shared").mkdir()
+    (tmp_path / "shared/x.json").write_text(json.dumps(shared))
+    run = tmp_path / "run" / "manifests.json"
+    run.parent.mkdir()
+    run.write_text(json.dumps({"dataset": "demos/x", "num_frames": 7, "same_as": "../shared/x.json"}))
+
+    class Dataset:  # what load_manifests asks of a dataset: its root and length
+        root, __len__ = Path("demos/x"), lambda self: 7
+
+    assert csd_eval.load_manifests(Dataset(), [], None, run.parent) == shared["manifests"]
+    assert "same_as" in json.loads(run.read_text())  # reused, the pointer left as it was
+    run.write_text(json.dumps({"dataset": "demos/x", "num_frames": 8, "same_as": "../shared/x.json"}))
+    with pytest.raises(SystemExit, match="8 frames.* holds demos/x \\(7 frames\\)"):
+        csd_eval.read_manifests(run)
+    run.write_text(json.dumps({"dataset": "demos/x", "num_frames": 7, "same_as": "../shared/gone.json"}))
+    with pytest.raises(SystemExit, match="same_as ../shared/gone.json is not a file"):
+        csd_eval.read_manifests(run)
 
 
 def test_eval_writes_manifests_and_metrics(trained, tmp_path):
