@@ -11,7 +11,7 @@ a list of stems pooled (results.claim_side: every file's episodes added up); the
 one policy on new layouts 0-39 is [stem, stem_seed10, stem_seed20]. results.py prints a - b in points with both 95 %
 intervals and, where the two sides ran the same episodes, the paired count and McNemar test.
 
-    python -m analysis.results --claims results/claims.json      # the default
+    python -m analysis.results --claims my_claims.json      # another list (the default: results/claims.json)
 """
 from __future__ import annotations
 

@@ -4,8 +4,8 @@ episodes.
 Two manifests of held-out frames (natural: 500 frames, default_rng(42); balanced: 100 per class with >= 100
 frames, default_rng(43)), saved to `--eval_out` and reused when they exist there (or a pointer there names a
 shared copy: read_manifests), so every model is scored on the same frames; greedy generation (16 new tokens,
-batch 8) read by the leading-label parser (csd.parse_label); micro / macro accuracy, per-class and per-task accuracy, accuracy by the target's distance to the grid lines
-and, for two-step instructions, by step (step_switch: where the target jumps to the second object),
+batch 8) read by the leading-label parser (csd.parse_label); micro / macro accuracy, per-class and per-task
+accuracy, accuracy by the target's distance to the grid lines and, for two-step instructions, by step (step_switch: where the target jumps to the second object),
 prediction distribution and confusion against the majority-class baseline and a model B: the untrained model
 (the base `--vlm`; tiny: the same seeded random init), or `--compare`'s checkpoint, with a paired comparison
 (results.json keeps B's scores under "untrained" and says which B it was in "compare"); written as

@@ -72,6 +72,7 @@ HEADLINE = {  # file stem -> row label: the anchors, then the paper's ablation o
     "vanilla": "vanilla: no CSD, w/o LFM", "lfm_only": "LFM only", "image_only": "image-only pretraining + LFM",
     "csd_only": "CSD w/o LFM", "xsvla": "XS-VLA: CSD + LFM"}
 VARIANTS = {**HEADLINE, **{f"{k}_random": v for k, v in HEADLINE.items()}}  # and the same rows on layouts=random
+CLAIMS_FILE = Path(__file__).resolve().parents[1] / "results" / "claims.json"  # wherever the command runs from
 SIM_FOLDERS = ("sim", "studies", "superseded")  # under --results: the sim_eval.py files (results/README.md)
 COLUMNS = ("Spatial", "Object", "Goal", "Long")
 SUFFIX = {"spatial": "Spatial", "object": "Object", "goal": "Goal", "long": "Long", "10": "Long"}  # tabletop_/libero_
@@ -96,9 +97,9 @@ FIG_COLORS = {"anchor": (120, 120, 120), "paper": (228, 26, 28), "other": (55, 1
 
 @dataclass
 class ResultsConfig:
-    results: str = "results"  # input folder (sim/, csd/, latent/) and where RESULTS.md and success.png go
+    results: str = "results"  # input (sim/, studies/, superseded/, csd/, latent/); RESULTS.md, success.png go here
     readme: str = "README.md"  # README whose results block is replaced ("" skips)
-    claims: str = "results/claims.json"  # the claim lines to print (the format: analysis/claims.py)
+    claims: str = ""  # the claim lines ("": this repository's results/claims.json; format: analysis/claims.py)
 
 
 @dataclass
@@ -535,7 +536,7 @@ def main(argv: list[str] | None = None) -> str:
     cfg = parse_args(argv)
     root = Path(cfg.results)
     runs, csd, latent = load_sim(*(root / f for f in SIM_FOLDERS)), load_csd(root / "csd"), load_latents(root)
-    claim_list = load_claims(Path(cfg.claims))
+    claim_list = load_claims(Path(cfg.claims) if cfg.claims else CLAIMS_FILE)
     root.mkdir(parents=True, exist_ok=True)
     success_png(runs, root / "success.png")
     body = render(runs, csd, latent, root, root, claim_list)

@@ -233,7 +233,8 @@ def test_claims_file_is_read_in_order_and_a_bad_record_named(tree):
     lines = md.split("### Claims")[1].splitlines()[2:4]
     assert lines[0] == ("- pooled a vs b ((a + csd_only) - b): +25.0 points Spatial, 35 [18, 57] (7 of 20) vs "
                         "10 [2, 40], intervals overlap (not measured in the paper)")
-    assert lines[1].startswith("- a vs b (a - b): +30.0 points Spatial") and lines[1].endswith("(paper, LIBERO: +6.0 average)")
+    assert lines[1].startswith("- a vs b (a - b): +30.0 points Spatial")
+    assert lines[1].endswith("(paper, LIBERO: +6.0 average)")  # the record's paper pair
     write(claims_file, {"groups": [{"question": "q", "claims": [rec, {**rec, "column": "avg"}]}]})
     with pytest.raises(SystemExit, match=r"claims.json: not a claims file \(groups\[0\].claims\[1\]: column 'avg'"):
         results.main(["--results", str(tree / "results"), "--readme", "", "--claims", str(claims_file)])
