@@ -81,15 +81,18 @@ def _kl_warmup_ratio(cfg) -> int:
 
 
 # Each preset lists only what it changes from TrainConfig's defaults (the paper's); a value may be a function of the
-# config resolved so far. tiny is the embedded default, sized for the 2-core CPU (docs/MEASUREMENTS.md; its lr and
-# loader choices are measured in docs/EXPERIMENTS.md, "Stage 2"); its kl_weight is the paper preset's.
+# config resolved so far. tiny is the embedded default: with csd.py, one hour of training on a 2-core CPU with bf16
+# matmuls (docs/MEASUREMENTS.md); it saves and evaluates the average of the weights and holds out 10 of the 400
+# recorded episodes for its curves (its lr, average and loader choices: docs/EXPERIMENTS.md, "Stage 2"). Its
+# kl_weight is the paper preset's.
 PRESETS = {
     "paper": {},
-    "tiny": dict(steps=3000, lr=1e-3, min_lr=1e-4, warmup_steps=100, weight_decay=1e-2,
-                 kl_warmup_steps=_kl_warmup_ratio, eval_every=250, eval_batches=4, save_every=250, num_workers=0),
+    "tiny": dict(steps=10_000, lr=1e-3, min_lr=1e-4, warmup_steps=100, weight_decay=1e-2,
+                 kl_warmup_steps=_kl_warmup_ratio, ema_decay=0.999, holdout_frac=0.025, eval_every=1000,
+                 eval_batches=4, save_every=500, num_workers=0),
 }
-# Named CPU budgets for the tiny preset: at most 1 h / 3 h on a 2-core CPU at 1.5 steps/s (batch 32;
-# docs/MEASUREMENTS.md). `default` is the preset's own.
+# Named step counts for the tiny preset, each named for the time it took on the slowest 2-core CPU measured (fp32,
+# 1.5 steps/s at batch 32; docs/MEASUREMENTS.md). `default` is the preset's own.
 BUDGETS = {"default": {}, "1h": dict(steps=5000), "3h": dict(steps=16000)}
 SMOKE = dict(steps=4, batch_size=2, warmup_steps=2, eval_every=2, eval_batches=1, save_every=2, num_workers=0)
 
@@ -109,7 +112,7 @@ class TrainConfig:
     action_key: str = lerobot.ACTION_KEY  # action feature
     holdout_frac: float = 0.1  # last fraction of episodes held out for the z = 0 diagnostic (0: none)
     # optimisation
-    budget: str = "default"  # named budget for the tiny preset on the 2-core CPU: default (3,000 steps) | 1h | 3h
+    budget: str = "default"  # named step count for the tiny preset: default (10,000 steps) | 1h (5,000) | 3h (16,000)
     steps: int = PAPER_STEPS  # optimiser steps in total (App. A.2: 160,000)
     batch_size: int = 32  # per process [silent; SmolVLA 32]
     lr: float = 1e-4  # peak learning rate [silent; SmolVLA 1e-4]
@@ -571,8 +574,11 @@ def setup(cfg: TrainConfig, overrides: dict, rank: int, world: int, device, comm
         ema = make_ema(policy, cfg.ema_decay)  # on --resume, the checkpoint's weights: the average so far
         if state is not None:
             if "weights" not in state:
-                raise SystemExit(f"lfm.py: --resume {cfg.out}: the checkpoint trained without --ema_decay; "
-                                 f"resume it without the flag")
+                raise SystemExit(f"lfm.py: --resume {cfg.out}: the checkpoint trained without averaging its weights; "
+                                 f"resume it with --ema_decay 0")
+            if state["ema_decay"] != cfg.ema_decay:
+                raise SystemExit(f"lfm.py: --resume {cfg.out}: the checkpoint averages its weights with decay "
+                                 f"{state['ema_decay']}; resume it with --ema_decay {state['ema_decay']}")
             policy.load_state_dict(state["weights"])
             ema.n_averaged.fill_(int(state["ema_updates"]))
     elif state is not None and "weights" in state and not cfg.diagnose:  # --diagnose reads the saved average

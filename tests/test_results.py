@@ -359,3 +359,17 @@ def test_csd_and_latent_sections_beside_the_paper(tree):
     assert row(md, "b.ckpt") == ["b.ckpt", "0.250", "3", "50.0 %", "-", "-", "40.0 %",
                                  "training (none held out), spatial", "1", "latent_b/latent.json"]
     assert row(md, "?")[3] == "62.0 %"
+
+
+def test_a_rows_training_seeds_and_longer_budgets_join_the_readme_table_after_it(tree):
+    write(tree / "results/sim/csd_only_s2.json", sim_json(ALL, {**TRAIN, "seed": 2}))
+    write(tree / "results/sim/csd_only_s1.json", sim_json({**ALL, "tabletop_goal": 10}, {**TRAIN, "seed": 1}))
+    write(tree / "results/studies/budgets/vanilla_3h.json", sim_json(ALL, {**TRAIN, "steps": 16000}))
+    write(tree / "results/studies/budgets/vanilla_1h_s1.json", sim_json(ALL, TRAIN))  # not a README row
+    runs = results.load_sim(*(tree / "results" / f for f in results.SIM_FOLDERS))
+    md = results.readme_md(runs, tree / "results", tree)
+    labels = [line.split("|")[1].strip() for line in md.splitlines() if line.startswith("| ") and "---" not in line]
+    at = labels.index("CSD w/o LFM")
+    assert labels[at + 1:at + 3] == ["CSD w/o LFM, seed 1", "CSD w/o LFM, seed 2"]  # seeds in order, after their row
+    assert row(md, "CSD w/o LFM, seed 1")[4] == "100 [72, 100]" and "vanilla, --budget 3h" in labels
+    assert not any("vanilla_1h_s1" in l for l in labels)
