@@ -465,19 +465,9 @@ def _run_job_timed(job: dict) -> dict:
     return r
 
 
-def distributed() -> tuple[int, int]:
-    """(rank, world_size); initialises gloo under torchrun."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return 0, 1
-    if not torch.distributed.is_initialized():
-        torch.distributed.init_process_group("gloo")
-    return torch.distributed.get_rank(), world
-
-
 def run_episodes(cfg: EvalConfig) -> list[dict]:
     """All episodes of the run: sharded over torchrun ranks, each shard over local workers, gathered everywhere."""
-    rank, world = distributed()
+    rank, world, _ = runtime.init_distributed(None)  # gloo under torchrun; the workers set their own threads
     mine = run_local(cfg, make_jobs(cfg)[rank::world], f"eval[{rank}/{world}]" if world > 1 else "eval")
     if world == 1:
         return mine
@@ -542,7 +532,7 @@ def run_eval(cfg: EvalConfig, argv: list[str]) -> dict | None:
     t0 = time.perf_counter()
     results = run_episodes(cfg)
     wall = time.perf_counter() - t0
-    rank, world = distributed()
+    rank, world, _ = runtime.init_distributed(None)  # the group run_episodes joined
     if world > 1:
         torch.distributed.destroy_process_group()
     if rank != 0:

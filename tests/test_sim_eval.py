@@ -12,7 +12,7 @@ import torch
 import data
 import sim_eval
 from sim import libero_env, record, results_format, tabletop, video
-from xsvla import lerobot
+from xsvla import lerobot, runtime
 
 HAVE_LIBERO = importlib.util.find_spec("libero") is not None
 libero = pytest.mark.skipif(not HAVE_LIBERO, reason="LIBERO not installed (pip install -r requirements-libero.txt)")
@@ -97,6 +97,16 @@ def test_a_protocol_mismatch_is_said(tmp_path, tiny_ckpt, capsys):
     assert out["layouts"] == "random" and "layouts_note" not in out
     with pytest.raises(SystemExit, match="--layouts 'fixed': expected one of libero, random"):
         sim_eval.main(["--layouts", "fixed"])
+
+
+def test_a_plain_run_is_rank_0_of_1_and_keeps_its_threads():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, threads - 1))
+    try:
+        assert runtime.init_distributed(None) == (0, 1, None)  # sim_eval.py's call: no device, threads untouched
+        assert torch.get_num_threads() == max(1, threads - 1) and not torch.distributed.is_initialized()
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_random_policy_scores_near_zero(tmp_path):

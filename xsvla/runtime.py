@@ -162,15 +162,19 @@ def resolve_device(name: str, local_rank: int = 0) -> torch.device:
     return torch.device("cpu")
 
 
-def init_distributed(device_name: str, threads: int = 0, loader_workers: int = 0) -> tuple[int, int, torch.device]:
-    """(rank, world size, device); under torchrun one process group, nccl on GPU and gloo on CPU.
+def init_distributed(device_name: str | None, threads: int = 0,
+                     loader_workers: int = 0) -> tuple[int, int, torch.device | None]:
+    """(rank, world size, device); under torchrun one process group, joined once (a later call finds it), nccl on
+    GPU and gloo on CPU.
 
-    threads: torch threads per process on CPU, 0 = the rule in the module docstring."""
+    threads: torch threads per process on CPU, 0 = the rule in the module docstring. device_name None: rank and
+    world only, on gloo, with no device bound and the threads left alone (sim_eval.py, whose episode workers pick
+    both); the device is then None."""
     world, rank, local = (int(os.environ.get(k, d)) for k, d in (("WORLD_SIZE", 1), ("RANK", 0), ("LOCAL_RANK", 0)))
-    device = resolve_device(device_name, local)
-    if world > 1:
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-    if device.type == "cpu":
+    device = None if device_name is None else resolve_device(device_name, local)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device is not None and device.type == "cuda" else "gloo")
+    if device is not None and device.type == "cpu":
         local_world = int(os.environ.get("LOCAL_WORLD_SIZE", world))
         torch.set_num_threads(threads or max(1, (os.cpu_count() or 1) // local_world - loader_workers))
     return rank, world, device
