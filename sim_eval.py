@@ -32,12 +32,11 @@ Protocol (choices where the paper is silent, with their source):
   rebuilt. An exception inside the policy is a bug and stops the run.
 - Failure reasons: tabletop env.failure_reason() ("wrong_object", "nothing_grasped", "dropped", "other");
   LIBERO has no such analysis: "timeout".
-- Approach (tabletop only; grounding question): per episode env.approach() -- which object the gripper
-  reached first ("target" = the first sub-task's object, "other", "none") and its closest approach to the target
-  in cm; for pick tasks how far the grasp of that object got (tabletop.GRASP_STAGES: far / over / closed /
-  pinched / lifted), whether it let go of a pinched object before lifting it ("let_go"), the lowest eef height
-  over it and the eef's offset from its center at the first pinch ("pinch_cm"); per suite the counts and the
-  medians. LIBERO records null.
+- Per episode the results JSON records episode, init_state, seed, steps, success, reason and error. Studies
+  extend the protocol through EvalConfig's methods, never its loop: policy_class() (analysis/prior_eval.py,
+  z ~ N(0, I) per chunk); env_class(), episode_fields() and suite_fields() (analysis/approach_eval.py: which
+  object the gripper reached first and how far its grasp got; results files written before that moved carry
+  those fields from this script itself).
 - --layouts libero|random (tabletop; sim/tabletop.py's docstring): the layout protocol, "libero" by default. The
   results JSON records it ("layouts") beside the checkpoint's demonstrations' protocol ("train_layouts", from
   lfm.py's train config), and a "layouts_note" (also printed) when the two differ.
@@ -86,8 +85,7 @@ import data
 import model
 from sim import expert, record, tabletop
 from sim.libero_env import LIBERO_INIT_STATES, LIBERO_STEP_LIMITS, LiberoEnv, import_libero, libero_task_names
-from sim.results_format import (EPISODE_OPTIONAL, EPISODE_SCHEMA, approach_summary, format_table, layouts_note,
-                                validate_results, wilson)
+from sim.results_format import EPISODE_OPTIONAL, EPISODE_SCHEMA, format_table, layouts_note, validate_results, wilson
 from sim.video import EpisodeVideo, contact_sheet
 from xsvla import lerobot, runtime
 
@@ -119,10 +117,24 @@ class EvalConfig:
 
     prog = "sim_eval.py"  # the script its results' command names (a class attribute, not a flag)
 
+    # the extension point of this protocol: a study's config subclass overrides these methods (and prog)
     def policy_class(self) -> type:
-        """The closed-loop wrapper around a --policy model checkpoint: ModelPolicy. The one extension point of this
-        protocol: a study's config subclass returns its own (analysis/prior_eval.py), and its prog."""
+        """The closed-loop wrapper around a --policy model checkpoint: ModelPolicy (analysis/prior_eval.py: its own)."""
         return ModelPolicy
+
+    def env_class(self) -> type:
+        """The tabletop simulator class: tabletop.TabletopEnv (analysis/approach_eval.py: a subclass that also
+        tracks the approach); LIBERO's is always libero_env.LiberoEnv."""
+        return tabletop.TabletopEnv
+
+    def episode_fields(self, env) -> dict:
+        """A study's fields of one episode's record, read off its simulator after the rollout (None where the
+        simulator failed to build or reset; written where results_format.EPISODE_OPTIONAL names them): none."""
+        return {}
+
+    def suite_fields(self, records: list[dict]) -> dict:
+        """A study's fields of one suite's summary, from its episodes' records: none."""
+        return {}
 
     def __post_init__(self):
         if self.policy not in POLICIES:
@@ -171,7 +183,8 @@ def episode_seed(seed: int, suite: str, task_id: int, episode: int) -> int:
 def make_env(suite: str, task_id: int, cfg: EvalConfig, render: bool):
     if suite in LIBERO_STEP_LIMITS:
         return LiberoEnv(suite, task_id, cfg.render_size or 256, cfg.settle_steps)
-    return tabletop.make_env(suite, task_id, image_size=cfg.render_size or 128, render=render, layouts=cfg.layouts)
+    return tabletop.make_env(suite, task_id, image_size=cfg.render_size or 128, render=render, layouts=cfg.layouts,
+                             env_class=cfg.env_class())
 
 
 def task_names(suite: str) -> list[str]:
@@ -355,8 +368,7 @@ def run_job(job: dict) -> dict:
     """One episode -> its result record (+ private timing / thumbnail fields starting with '_')."""
     cfg, policy = _W["cfg"], _W["policy"]
     s, t, e = job["suite"], job["task_id"], job["episode"]
-    res = {**job, "steps": 0, "success": False, "reason": "other", "error": None, "reached": None, "target_cm": None,
-           "grasp": None, "low_cm": None, "let_go": None, "pinch_cm": None, "_policy_s": 0.0, "_sim_s": 0.0}
+    res = {**job, "steps": 0, "success": False, "reason": "other", "error": None, "_policy_s": 0.0, "_sim_s": 0.0}
     t0 = time.perf_counter()
     try:
         env = _get_env(s, t)
@@ -366,14 +378,14 @@ def run_job(job: dict) -> dict:
             obs, _ = env.reset(seed=job["seed"], options={"init_state": job["init_state"]})
     except Exception as ex:  # simulator build / reset failure
         _drop_env()
-        return {**res, "reason": "sim_error", "error": _error(ex), "_sim_s": time.perf_counter() - t0}
+        return {**res, **cfg.episode_fields(None), "reason": "sim_error", "error": _error(ex),
+                "_sim_s": time.perf_counter() - t0}
     res["_sim_s"] += time.perf_counter() - t0
     video = EpisodeVideo(Path(cfg.video_dir) / s / f"task{t:02d}_ep{e:02d}.mp4", env.instruction) \
         if cfg.video_dir else None
     policy.reset(env, job["seed"])
     obs = rollout(env, policy, obs, min(step_limit(s), cfg.max_steps or 10**9), res, video)
-    if hasattr(env, "approach"):  # tabletop: where the gripper went (grounding)
-        res.update(env.approach())
+    res.update(cfg.episode_fields(env))
     if video:
         res["_thumb"] = video.close(obs, res["success"], res["reason"], res["steps"])
     return res
@@ -494,7 +506,7 @@ def summarize(cfg: EvalConfig, results: list[dict], config: dict, timing: dict) 
                      "init_states_per_task": inits,
                      "steps_per_episode": sum(r["steps"] for r in rs) / len(rs),
                      "failures": dict(sorted(Counter(r["reason"] for r in rs if not r["success"]).items())),
-                     "tasks": tasks, "approach": approach_summary(rs)}
+                     "tasks": tasks, **cfg.suite_fields(rs)}
     average = sum(v["success"] for v in suites.values()) / len(suites)
     tabletop_run = all(s in tabletop.SUITES for s in suites)
     train = ((config.get("checkpoint") or {}).get("train_config") or {}).get("data_layouts")
@@ -518,9 +530,11 @@ def run_config(cfg: EvalConfig, argv: list[str]) -> dict:
             "world_size": int(os.environ.get("WORLD_SIZE", "1")), "versions": versions, "checkpoint": ckpt}
 
 
-def main(argv: list[str] | None = None) -> dict | None:
+def main(argv: list[str] | None = None, cls: type = EvalConfig, doc: str = __doc__) -> dict | None:
+    """The command line -> run_eval. A study's entry point passes its EvalConfig subclass and its docstring (the
+    --help text): analysis/prior_eval.py, analysis/approach_eval.py."""
     argv = sys.argv[1:] if argv is None else argv
-    return run_eval(parse_args(argv), argv)
+    return run_eval(parse_args(argv, cls, doc), argv)
 
 
 def run_eval(cfg: EvalConfig, argv: list[str]) -> dict | None:
@@ -557,8 +571,8 @@ def run_eval(cfg: EvalConfig, argv: list[str]) -> dict | None:
     return out
 
 
-def parse_args(argv: list[str] | None = None) -> EvalConfig:
-    return runtime.parse(EvalConfig, argv, doc=__doc__)[0]
+def parse_args(argv: list[str] | None = None, cls: type = EvalConfig, doc: str = __doc__) -> EvalConfig:
+    return runtime.parse(cls, argv, doc=doc)[0]
 
 
 if __name__ == "__main__":

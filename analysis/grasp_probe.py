@@ -1,8 +1,9 @@
 """Does the policy hold the grasps it was trained on? Its gripper command on the demonstrations' own frames.
 
 Closed-loop rollouts show policies that pinch the named cube and then command the gripper open before
-lifting it ("let go first" in sim_eval.py's grasp table). This asks whether that is a misfit of the demonstrated
-grasps or a reaction to states the demonstrations never show. Method (numbered as it runs):
+lifting it ("let go first" in the grasp table of analysis/approach_eval.py's records). This asks whether that is a
+misfit of the demonstrated grasps or a reaction to states the demonstrations never show. Method (numbered as it
+runs):
   1. The policy (model.load_policy) and a tabletop-format LeRobot dataset; every frame is built exactly
      as lfm.py trains on it (data.ChunkDataset with the checkpoint's stats and image size).
   2. Phases around each episode's first grasp, from the recorded gripper command (+1 closes, -1 opens) and the
@@ -34,6 +35,7 @@ from tqdm import tqdm
 import data
 import model
 import sim_eval
+from analysis.approach_eval import TrackedTabletopEnv
 from sim import record, tabletop
 from sim.expert import ScriptedExpert
 from xsvla import lerobot, runtime
@@ -117,7 +119,7 @@ def handover(cfg: ProbeConfig) -> dict:
     for ep in tqdm(eps[:cfg.episodes or None], desc="handover", unit="ep"):
         key = (ep["suite"], int(ep["task_id"]))
         if key not in envs:
-            envs[key] = tabletop.make_env(*key, render=False)
+            envs[key] = tabletop.make_env(*key, render=False, env_class=TrackedTabletopEnv)
         env = envs[key]
         if env.task.subtasks[0][0] == "push":
             continue
@@ -126,7 +128,7 @@ def handover(cfg: ProbeConfig) -> dict:
         ex.reset(env)
         for _ in range(env.max_episode_steps):
             obs, _, _, _, info = env.step(ex.act(env))
-            if np.isfinite(env.pinch_xy):  # the first pinch (tabletop's grasp tracking)
+            if np.isfinite(env.pinch_xy):  # the first pinch (TrackedTabletopEnv's grasp tracking)
                 break
         else:
             rows.append(None)  # the expert's offset grasp never pinched

@@ -5,26 +5,27 @@ sqrt(latent_dim), never near 0, so z = 0 is an input outside its training; lfm.p
 that as a z = 0 gap with no prior gap. This runs sim_eval.py's protocol unchanged (its flags, episodes, seeds,
 workers and results JSON) with one difference, in the closed-loop wrapper: each chunk's z is drawn from N(0, I),
 from the episode's generator after that chunk's flow noise, so the noise is the one sim_eval.py draws for the same
-episode and the two runs pair episode by episode (`--latent zero` is sim_eval.py's run itself, from this entry
-point). The results JSON records "latent" in its "eval" flags; sim_eval.py's results format, its checks and
-analysis/results.py's tables read it as they read sim_eval.py's own, and the files written when this was
-`sim_eval.py --latent prior` the same way.
+episode and the two runs pair episode by episode. It runs on analysis/approach_eval.py's tracked env, so its
+files carry the approach and grasp records, as they did when this was `sim_eval.py --latent prior`, and
+`--latent zero` is approach_eval's run (sim_eval.py's, with those records) from this entry point. The results JSON
+records "latent" in its "eval" flags; sim_eval.py's results format, its checks and analysis/results.py's tables
+read it as they read sim_eval.py's own, and the files written when this was `sim_eval.py --latent prior` the same
+way.
 
     python -m analysis.prior_eval --ckpt lfm.ckpt --workers 2 --json results/sim/lfm_zprior.json
     python -m analysis.prior_eval --ckpt runs/spatial100.ckpt --suite tabletop_spatial --demo_layouts demos/spatial100
 """
-import sys
 from dataclasses import dataclass
 
 import torch
 
 import sim_eval
-from xsvla import runtime
+from analysis.approach_eval import ApproachEvalConfig
 
 
 @dataclass
-class PriorEvalConfig(sim_eval.EvalConfig):
-    latent: str = "prior"  # z at inference: prior (z ~ N(0, I) per chunk) | zero (the paper's: sim_eval.py's run)
+class PriorEvalConfig(ApproachEvalConfig):
+    latent: str = "prior"  # z at inference: prior (z ~ N(0, I) per chunk) | zero (the paper's: approach_eval's run)
     prog = "-m analysis.prior_eval"
 
     def policy_class(self) -> type:
@@ -33,10 +34,10 @@ class PriorEvalConfig(sim_eval.EvalConfig):
     def __post_init__(self):
         if self.latent not in ("zero", "prior"):
             raise SystemExit(f"--latent {self.latent!r}: expected zero or prior")
+        self.json = self.json or f"runs/sim_eval/{self.suite}_z{self.latent}.json"  # before approach_eval's default
         super().__post_init__()
         if self.policy != "model":
             raise SystemExit(f"--policy {self.policy}: prior_eval samples a checkpoint's latent (--policy model)")
-        self.json = self.json or f"runs/sim_eval/{self.suite}_z{self.latent}.json"
 
 
 class PriorZPolicy(sim_eval.ModelPolicy):
@@ -53,9 +54,7 @@ class PriorZPolicy(sim_eval.ModelPolicy):
 
 
 def main(argv: list[str] | None = None) -> dict | None:
-    argv = sys.argv[1:] if argv is None else argv
-    cfg = runtime.parse(PriorEvalConfig, argv, doc=__doc__)[0]
-    return sim_eval.run_eval(cfg, argv)
+    return sim_eval.main(argv, PriorEvalConfig, __doc__)
 
 
 if __name__ == "__main__":

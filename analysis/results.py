@@ -231,7 +231,7 @@ def failures_md(runs: list[Run]) -> list[str]:
 
 
 def approach_md(runs: list[Run]) -> list[str]:
-    """Where the gripper went first (sim_eval's tabletop approach analysis), for the rows that recorded it."""
+    """Where the gripper went first (analysis/approach_eval.py's tabletop records), for the rows that recorded it."""
     rows = []
     for r in (r for r in runs if r.d and all(s.get("approach") for s in r.d["suites"].values())):
         a = [s["approach"] for s in r.d["suites"].values()]
@@ -241,7 +241,7 @@ def approach_md(runs: list[Run]) -> list[str]:
         med = f"{statistics.median(cms):.1f}" if cms else "n/a"
         rows.append([r.label, *(f"{pct(sum(x[k] for x in a) / n)} %" for k in REACHED), med])
     if not rows:
-        return ["No results file records the approach analysis yet (re-run sim_eval.py on a checkpoint to record it).", ""]
+        return ["No results file records the approach analysis yet (python -m analysis.approach_eval records it).", ""]
     return [*table(["variant", "reached the named object first", "reached another object first", "reached none",
                     "median closest approach to the named object (cm)"], rows),
             "The same first column per suite, for the rows that ran all four (Goal keeps one layout for every "
@@ -276,7 +276,7 @@ def grasp_md(runs: list[Run]) -> list[str]:
                      "not recorded" if not any("pinch_cm" in ep for ep in eps)
                      else f"{statistics.median(pinch):.1f} ({len(pinch)})" if pinch else "n/a"])
     if not rows:
-        return ["No results file records the grasp stages yet (re-run sim_eval.py on a checkpoint to record them).", ""]
+        return ["No results file records the grasp stages yet (python -m analysis.approach_eval records them).", ""]
     return table(["variant", "pick episodes", "never lowered over it", "lowered, never closed there",
                   "closed there, not pinched", "pinched, not lifted", "of which let go first", "lifted",
                   "median lowest eef height over it (cm)",

@@ -26,9 +26,11 @@ The format (`sim_eval.py --json`; RESULTS_SCHEMA, checked by validate_results):
                 "sim_ms_per_step", "episodes_per_min"}}
     # policy_s / sim_s / setup_s: wall seconds summed over processes (sim includes rendering); cpu_s: their CPU time
 
-Older files lack the optional fields (per episode reached / target_cm, then grasp / low_cm, let_go, pinch_cm; per suite
-approach and its grasp counts, init_states_per_task; the checkpoint's n_action_steps); they still validate, and
-results.py marks what they do not record.
+Optional fields. The approach (per episode reached ... pinch_cm, per suite approach) is written by
+analysis/approach_eval.py, sim_eval.py's protocol on an env that tracks it; sim_eval.py wrote it itself before the
+tracking moved there (the earliest of those files: reached / target_cm only, then grasp / low_cm, let_go, pinch_cm).
+sim_eval.py's own files now lack it, and so do the oldest, which may also lack init_states_per_task and the
+checkpoint's n_action_steps. All validate, and results.py marks what a file does not record.
 """
 import math
 import statistics
@@ -48,8 +50,8 @@ def wilson(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
 
 EPISODE_SCHEMA = {"episode": int, "seed": int, "init_state": int, "steps": int, "success": bool, "reason": str,
                   "error": NULLSTR}
-REACHED = ("target", "other", "none")  # env.approach()["reached"] values, in table order
-GRASP_STAGES = ("far", "over", "closed", "pinched", "lifted")  # tabletop.GRASP_STAGES, in table order
+REACHED = ("target", "other", "none")  # approach_eval's approach()["reached"] values, in table order
+GRASP_STAGES = ("far", "over", "closed", "pinched", "lifted")  # how far the grasp of the target got, in table order
 EPISODE_OPTIONAL = {"reached": NULLSTR, "target_cm": (int, float, type(None)),  # tabletop approach (newer files)
                     "grasp": NULLSTR, "low_cm": (int, float, type(None)),  # and its grasp stage (newer still)
                     "let_go": (bool, type(None)),  # and whether it let go of the pinched target (newer)

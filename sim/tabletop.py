@@ -69,9 +69,6 @@ EEF_LOW = np.array([-0.3, -0.3, 0.03])
 EEF_HIGH = np.array([0.3, 0.3, 0.32])
 HOME = np.array([0.0, 0.12, 0.3])
 EXPERT_STYLES = ("left_low_fast", "right_mid", "top_high_slow")
-REACH_XY, REACH_PUSH, REACH_Z = 0.03, HALF + 0.025, 2 * HALF + 0.035  # approach analysis: eef within 3 cm of the
-# object center (7 cm for push tasks: the expert pushes from behind), below pregrasp height above its base
-GRASP_STAGES = ("far", "over", "closed", "pinched", "lifted")  # how far the grasp of the first sub-task's object got
 STEP_LIMITS = {"tabletop_spatial": 250, "tabletop_object": 250, "tabletop_goal": 250, "tabletop_long": 500}
 
 
@@ -326,9 +323,6 @@ class TabletopEnv(gymnasium.Env):
         self.init_pos = {n: d.xpos[self.body[n]].copy() for n in self.names}
         self.steps, self.subtask, self.first_lifted, self.first_touched = 0, 0, None, None
         self.held_target, self._success = False, False
-        self.first_reached, self.closest_target = None, np.inf
-        self.grip, self.grasp_stage, self.lowest_over, self.let_go, self._pinched = -1.0, 0, np.inf, False, False
-        self.pinch_xy = np.inf  # eef's horizontal offset from the first object's center when first pinched
         return self._obs(), self._info()
 
     def step(self, action):
@@ -339,7 +333,6 @@ class TabletopEnv(gymnasium.Env):
         d = self.data
         goal = np.clip(d.qpos[:3] + a[:3] * ACTION_SCALE_M, EEF_LOW, EEF_HIGH)
         finger = FINGER_OPEN * (1.0 - a[6]) / 2.0
-        self.grip = float(a[6])
         d.ctrl[:] = [*goal, d.qpos[3] + a[5] * ACTION_SCALE_YAW, finger, finger]  # a[3], a[4] ignored
         mujoco.mj_step(self.model, d, nstep=SUBSTEPS)
         self.steps += 1
@@ -453,62 +446,10 @@ class TabletopEnv(gymnasium.Env):
             self.first_lifted, self.first_touched, self.held_target = None, None, False
         if self.first_touched is None and touching:
             self.first_touched = next(iter(touching))
-        self._track_approach(touching)
         held = self.grasped()
         if held is not None and self.data.xpos[self.body[held]][2] > HALF + 0.025:
             self.first_lifted = self.first_lifted or held
             self.held_target = self.held_target or held == self.target_name()
-
-    def _track_approach(self, touching):
-        """Where the gripper went, for the grounding analysis: the first object whose center came within REACH_XY
-        of the eef (horizontally; REACH_PUSH for push tasks) while the eef was below REACH_Z above its base, and the
-        closest horizontal approach to the first sub-task's object while that low. Judged on current positions.
-        For a pick (every kind but push) also how far the grasp of that object got (GRASP_STAGES: lowered over it
-        within REACH_XY, the gripper commanded closed (> 0) there, pinched by both fingers from the sides (standing
-        at least its width less 1 cm apart: fingers closed on its top face touch it too, and hold nothing), lifted
-        2.5 cm), whether the gripper was commanded open while it pinched the object before ever lifting it ("let go"),
-        and the lowest eef height above its base while within REACH_XY."""
-        (kind, first, _), eef = self.task.subtasks[0], self.data.qpos[:3]
-        reach = REACH_PUSH if kind == "push" else REACH_XY
-        for n in self.names:
-            p = self.data.xpos[self.body[n]]
-            dist = float(np.linalg.norm(eef[:2] - p[:2]))
-            if n == first and dist < REACH_XY:
-                self.lowest_over = min(self.lowest_over, eef[2] - p[2] + HALF)
-            if eef[2] - p[2] + HALF > REACH_Z:
-                continue
-            if n == first:
-                self.closest_target = min(self.closest_target, dist)
-                if dist < REACH_XY:
-                    self.grasp_stage = max(self.grasp_stage, 2 if self.grip > 0 else 1)
-            if self.first_reached is None and dist < reach:
-                self.first_reached = n
-        # the pads' inner faces stand at -+ opening: both on it and about its width apart = pinched from the sides
-        sides = self.data.qpos[4] + self.data.qpos[5] > 2 * HALF - 0.01
-        pinched = len(touching.get(first, ())) == 2 and sides
-        if pinched and not np.isfinite(self.pinch_xy):
-            self.pinch_xy = float(np.linalg.norm(eef[:2] - self.data.xpos[self.body[first]][:2]))
-        if pinched:  # lifted as in first_lifted
-            self.grasp_stage = max(self.grasp_stage, 4 if self.data.xpos[self.body[first]][2] > HALF + 0.025 else 3)
-        if self.grasp_stage == 3 and self.grip <= 0 and (pinched or self._pinched):  # opened on it, not yet lifted
-            self.let_go = True
-        self._pinched = pinched
-
-    def approach(self):
-        """{"reached": "target" | "other" | "none", "target_cm": closest approach to the first sub-task's object in
-        cm (null if the eef never came low), "grasp": a GRASP_STAGES name (null for push tasks), "low_cm": the
-        lowest eef height above that object's base while within REACH_XY of it, in cm (null if never; the expert
-        grasps at GRASP_Z = 5 cm), "pinch_cm": the eef's horizontal offset from its center when the fingers first
-        pinched it, in cm (null if never; the expert pinches centred), "let_go": opened the gripper on it before ever
-        lifting it (null for push)}: did
-        the arm go to the named object first (grounding), and did it grasp it?"""
-        kind, first, _ = self.task.subtasks[0]
-        reached = "none" if self.first_reached is None else "target" if self.first_reached == first else "other"
-        cm = lambda v: None if not np.isfinite(v) else round(100 * float(v), 2)
-        return {"reached": reached, "target_cm": cm(self.closest_target),
-                "grasp": None if kind == "push" else GRASP_STAGES[self.grasp_stage], "low_cm": cm(self.lowest_over),
-                "pinch_cm": cm(self.pinch_xy),
-                "let_go": None if kind == "push" else bool(self.let_go)}
 
     def failure_reason(self):
         """'none' on success; else the first thing that went wrong, judged on the current sub-task's target."""
@@ -525,12 +466,13 @@ class TabletopEnv(gymnasium.Env):
         return "other"
 
 
-def make_env(suite, task_id, image_size=128, render=True, layouts="libero"):
-    """One task's environment; layouts picks the protocol (LAYOUTS; the module docstring, "Layouts")."""
+def make_env(suite, task_id, image_size=128, render=True, layouts="libero", env_class=TabletopEnv):
+    """One task's environment; layouts picks the protocol (LAYOUTS; the module docstring, "Layouts"). env_class:
+    TabletopEnv or a subclass that also measures something (analysis/approach_eval.py)."""
     if suite not in SUITES:
         raise ValueError(f"unknown suite {suite!r}; expected one of {list(SUITES)}")
     if not 0 <= task_id < len(SUITES[suite]):
         raise ValueError(f"task_id must be in [0, {len(SUITES[suite])}) for {suite}, got {task_id}")
     if image_size < 16:
         raise ValueError(f"image_size must be >= 16, got {image_size}")
-    return TabletopEnv(SUITES[suite][task_id], image_size=image_size, render=render, layouts=layouts)
+    return env_class(SUITES[suite][task_id], image_size=image_size, render=render, layouts=layouts)

@@ -8,7 +8,7 @@ import torch
 
 import model
 import sim_eval
-from analysis import prior_eval, results
+from analysis import approach_eval, prior_eval, results
 from sim import results_format, tabletop
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,8 +43,8 @@ def test_runs_sim_evals_protocol_and_its_results_tabulate(tmp_path, tiny_ckpt):
     flags = ["--ckpt", tiny_ckpt, "--suite", "tabletop_object", "--tasks", "0", "--episodes_per_task", "1",
              "--max_steps", "12", "--workers", "1", "--threads", "1", "--quiet"]
     zero = prior_eval.main([*flags, "--latent", "zero", "--json", str(tmp_path / "sim/zero.json")])
-    paper = sim_eval.main([*flags, "--json", str(tmp_path / "sim/paper.json")])
-    assert zero["suites"] == paper["suites"]  # --latent zero is sim_eval.py's run
+    paper = approach_eval.main([*flags, "--json", str(tmp_path / "sim/paper.json")])
+    assert zero["suites"] == paper["suites"]  # --latent zero is approach_eval's run: sim_eval.py's, tracked
     out = prior_eval.main([*flags, "--json", str(tmp_path / "sim/prior.json")])
     assert out["config"]["eval"]["latent"] == "prior" and "latent" not in paper["config"]["eval"]
     assert out["config"]["command"].startswith("python -m analysis.prior_eval --ckpt")

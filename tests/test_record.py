@@ -5,6 +5,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
+from analysis import approach_eval
 from sim import expert, record, tabletop
 from xsvla import lerobot
 
@@ -123,8 +124,9 @@ def test_a_noisy_recording_keeps_the_operators_action_at_the_state_it_reached():
 def test_grasp_jitter_moves_the_recorded_pinch_off_centre():
     cfg = record.RecordConfig(suite="tabletop_spatial", episodes_per_task=1, image_size=16, grasp_jitter=0.03)
     job = record.record_jobs(cfg)[0]
+    env = record._ENVS[(job["suite"], job["task_id"], 16, "libero")] = tabletop.make_env(  # it tracks the pinch
+        job["suite"], job["task_id"], image_size=16, env_class=approach_eval.TrackedTabletopEnv)
     r = record._record_one(job)
-    env = record._ENVS[(job["suite"], job["task_id"], 16, "libero")]
     assert r["success"] and 0.005 < abs(r["grasp_offset"]) <= 0.03
     assert abs(env.pinch_xy - abs(r["grasp_offset"])) < 0.01  # the pinch lands where the operator aimed (m)
     assert record._record_one(job)["grasp_offset"] == r["grasp_offset"]  # drawn per episode, from its seed

@@ -61,12 +61,7 @@ def test_demo_layouts_replay_the_recorded_layouts(tmp_path):
     out = run(tmp_path, "--policy", "expert", "--suite", "tabletop_goal", "--tasks", "3", "--episodes_per_task", "2",
               "--demo_layouts", str(ds))
     s = out["suites"]["tabletop_goal"]
-    pinch = s["approach"].pop("median_pinch_cm")  # both lifted: none let go, and the expert pinches centred
-    assert pinch["let_go"] is None and 0.0 <= pinch["kept"] < 1.0
-    assert s["success"] == 1.0 and s["approach"] == {"target": 2, "other": 0, "none": 0, "median_target_cm": 0.0,
-                                           "grasp": {"far": 0, "over": 0, "closed": 0, "pinched": 0, "lifted": 2},
-                                           "pinched_let_go": 0}
-    assert [ep["let_go"] for ep in episodes(out)] == [False, False]
+    assert s["success"] == 1.0 and "approach" not in s  # the approach: analysis/approach_eval.py
     assert [ep["init_state"] for ep in episodes(out)] == [-1, -1]
     recorded = lerobot.LeRobotDataset(ds)
     env = tabletop.make_env("tabletop_goal", 3, render=False)

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from sim import expert as E
-from sim import results_format
 from sim import tabletop as T
 
 
@@ -165,62 +164,6 @@ def test_failure_reasons_wrong_object_and_dropped():
     assert info["grasped"] == "red_cube"
     info = run(env, lambda e: np.array([0, 0, 0, 0, 0, 0, -1.0]), steps=30)
     assert not info["success"] and env.failure_reason() == "dropped"
-
-
-def test_approach_names_the_object_reached_first():
-    env = T.make_env("tabletop_object", 0, render=False)  # "put the red cube in the basket"
-    env.reset(options={"init_state": 2})
-    assert env.approach() == {"reached": "none", "target_cm": None, "grasp": "far", "low_cm": None,
-                               "pinch_cm": None, "let_go": False}  # starts high
-    expert = E.ScriptedExpert(1, seed=0)
-    expert.reset(env)
-    run(env, expert.act)
-    a = env.approach()
-    assert a["reached"] == "target" and a["target_cm"] < 1.0 and a["grasp"] == "lifted"
-    assert abs(a["low_cm"] - 100 * T.GRASP_Z) < 1.0  # the expert grasps at GRASP_Z
-    env.reset(options={"init_state": 2})
-    expert.reset(env, subtasks=[("in", "red_cylinder", "basket")])  # an operator who picks the distractor
-    run(env, expert.act)
-    assert env.approach()["reached"] == "other" and env.approach()["target_cm"] > 3.0
-    assert env.approach()["grasp"] == "far"
-
-
-@pytest.mark.parametrize("change, stage", [("never_close", "over"), ("stay_high", "closed"), ("on_top", "closed"),
-                                           ("let_go", "pinched"), (None, "lifted")])
-def test_grasp_stage_says_how_far_the_grasp_got(change, stage):
-    """The expert on "put the red cube in the basket", altered: fingers never close -> "over"; never below 11.5 cm
-    (over the object but above its top, so closing pinches nothing) -> "closed"; held at 10.6 cm, the fingertips
-    2 mm into its top, so the closing fingers slide onto its top face and both touch it -> still "closed" (a policy
-    failure seen in rollouts); opens again 3 steps after pinching it and never closes -> "pinched" and let go (the
-    commonest policy failure on fitted layouts); unaltered -> "lifted", not let go."""
-    env = T.make_env("tabletop_object", 0, render=False)
-    env.reset(options={"init_state": 2})
-    expert = E.ScriptedExpert(1, seed=0)
-    expert.reset(env)
-
-    def policy(e):
-        a = expert.act(e).copy()
-        if change == "never_close":
-            a[6] = -1.0
-        if change == "stay_high" and e.data.qpos[2] + a[2] * T.ACTION_SCALE_M < 0.115:
-            a[2] = 0.0
-        if change == "on_top":  # the eef target no lower than 10.6 cm
-            a[2] = max(a[2], (0.106 - e.data.qpos[2]) / T.ACTION_SCALE_M)
-        if change == "let_go" and e.grasp_stage == 3:
-            pinched[0] += 1
-            if pinched[0] > 3:
-                a[:] = 0.0
-                a[6] = -1.0
-        both[0] += len(e._finger_contacts().get("red_cube", ())) == 2
-        return a
-    both, pinched = [0], [0]
-    run(env, policy, steps=120)
-    assert env.approach()["grasp"] == stage and T.GRASP_STAGES == results_format.GRASP_STAGES  # the results format's copy
-    assert (env.approach()["low_cm"] > 10.5) == (change in ("stay_high", "on_top"))
-    assert (both[0] > 0) == (change in ("on_top", "let_go", None))  # on its top, both fingers did touch it
-    assert env.approach()["let_go"] == (change == "let_go")
-    pinch = env.approach()["pinch_cm"]  # offset from the cube's center at the first pinch: the expert's is centred
-    assert (pinch is None) == (change in ("never_close", "stay_high", "on_top")) and (pinch is None or pinch < 1.0)
 
 
 @pytest.mark.parametrize("layouts", T.LAYOUTS)
