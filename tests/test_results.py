@@ -7,7 +7,7 @@ import pytest
 from PIL import Image
 
 import sim_eval
-from analysis import results
+from analysis import approach_eval, results
 from sim import results_format
 
 REASONS = ("wrong_object", "nothing_grasped", "dropped", "timeout")  # timeout counts as "other"
@@ -15,9 +15,11 @@ REASONS = ("wrong_object", "nothing_grasped", "dropped", "timeout")  # timeout c
 
 def sim_json(successes: dict[str, int], train_config: dict | None = None, n: int = 10, approach: bool = False,
              grasp: bool = False, let_go: bool = False) -> dict:
-    """What sim_eval.py --json writes for n episodes of task 0 per suite, built with sim_eval.summarize itself."""
+    """What sim_eval.py --json writes for n episodes of task 0 per suite, built with sim_eval.summarize itself
+    (approach: what python -m analysis.approach_eval --json writes)."""
     suite = next(iter(successes)) if len(successes) == 1 else "tabletop_all"
-    cfg = sim_eval.EvalConfig(suite=suite, policy="model" if train_config else "random", episodes_per_task=n)
+    cls = approach_eval.ApproachEvalConfig if approach else sim_eval.EvalConfig
+    cfg = cls(suite=suite, policy="model" if train_config else "random", episodes_per_task=n)
     eps = [{"suite": s, "task_id": 0, "episode": e, "seed": e, "init_state": e, "steps": 100 + e, "success": e < k,
             "reason": "none" if e < k else REASONS[e % len(REASONS)], "error": None}
            for s, k in successes.items() for e in range(n)]
