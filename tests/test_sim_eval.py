@@ -12,7 +12,7 @@ import torch
 import data
 import sim_eval
 from sim import libero_env, record, results_format, tabletop, video
-from xsvla import lerobot
+from xsvla import lerobot, runtime
 
 HAVE_LIBERO = importlib.util.find_spec("libero") is not None
 libero = pytest.mark.skipif(not HAVE_LIBERO, reason="LIBERO not installed (pip install -r requirements-libero.txt)")
@@ -61,12 +61,7 @@ def test_demo_layouts_replay_the_recorded_layouts(tmp_path):
     out = run(tmp_path, "--policy", "expert", "--suite", "tabletop_goal", "--tasks", "3", "--episodes_per_task", "2",
               "--demo_layouts", str(ds))
     s = out["suites"]["tabletop_goal"]
-    pinch = s["approach"].pop("median_pinch_cm")  # both lifted: none let go, and the expert pinches centred
-    assert pinch["let_go"] is None and 0.0 <= pinch["kept"] < 1.0
-    assert s["success"] == 1.0 and s["approach"] == {"target": 2, "other": 0, "none": 0, "median_target_cm": 0.0,
-                                           "grasp": {"far": 0, "over": 0, "closed": 0, "pinched": 0, "lifted": 2},
-                                           "pinched_let_go": 0}
-    assert [ep["let_go"] for ep in episodes(out)] == [False, False]
+    assert s["success"] == 1.0 and "approach" not in s  # the approach: analysis/approach_eval.py
     assert [ep["init_state"] for ep in episodes(out)] == [-1, -1]
     recorded = lerobot.LeRobotDataset(ds)
     env = tabletop.make_env("tabletop_goal", 3, render=False)
@@ -97,6 +92,16 @@ def test_a_protocol_mismatch_is_said(tmp_path, tiny_ckpt, capsys):
     assert out["layouts"] == "random" and "layouts_note" not in out
     with pytest.raises(SystemExit, match="--layouts 'fixed': expected one of libero, random"):
         sim_eval.main(["--layouts", "fixed"])
+
+
+def test_a_plain_run_is_rank_0_of_1_and_keeps_its_threads():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, threads - 1))
+    try:
+        assert runtime.init_distributed(None) == (0, 1, None)  # sim_eval.py's call: no device, threads untouched
+        assert torch.get_num_threads() == max(1, threads - 1) and not torch.distributed.is_initialized()
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_random_policy_scores_near_zero(tmp_path):
