@@ -17,7 +17,7 @@ and no prior gap, and may still show a z = 0 gap (z = 0 is not a norm its decode
     python lfm.py --init csd.ckpt --no_latent --out csd_fm.ckpt   # "w/o LFM": plain flow matching
     python lfm.py --resume                               # continue lfm.ckpt/ with the same data order
     python lfm.py --smoke                                # a few steps, seconds
-    python lfm.py --init csd.ckpt --budget 3h --out lfm_3h.ckpt   # 16,000 steps, at most about 3 h on the 2-core CPU
+    python lfm.py --init csd.ckpt --budget 3h --out lfm_3h.ckpt   # 16,000 steps (the default: 10,000)
     python lfm.py --out lfm.ckpt --diagnose              # held-out flow loss: posterior z, z = 0, z ~ N(0, I)
     torchrun --nproc_per_node 8 lfm.py --preset paper --dataset HuggingFaceVLA/libero --init csd.ckpt
 
@@ -46,10 +46,10 @@ Choices where the paper is silent (named, with their source):
   resumed run repeats an uninterrupted one exactly on CPU (same thread count), and the order
   does not depend on the number of DataLoader workers.
 - `--batch_size` is per process; the effective batch is batch_size x world size.
-- `--ema_decay d` (off by default, as in SmolVLA): the checkpoint holds an exponential moving average of the
-  weights (make_ema: torch's AveragedModel, decay min(d, (1 + n) / (10 + n)) after n updates, TensorFlow's rule),
-  which sim_eval.py then loads and the held-out diagnostic scores (eval_*; the trained weights as eval_raw_*);
-  the trained weights live in the training state, so --resume continues them exactly.
+- `--ema_decay d` (off in the paper preset, as in SmolVLA; the tiny preset's 0.999): the checkpoint holds an
+  exponential moving average of the weights (make_ema: torch's AveragedModel, decay min(d, (1 + n) / (10 + n)) after
+  n updates, TensorFlow's rule), which sim_eval.py then loads and the held-out diagnostic scores (eval_*; the
+  trained weights as eval_raw_*); the trained weights live in the training state, so --resume continues them exactly.
 - no image augmentation (SmolVLA's; the paper names none for stage 2).
 """
 import contextlib
@@ -130,7 +130,8 @@ class TrainConfig:
     eval_batches: int = 8  # held-out batches per diagnostic
     save_every: int = 10_000  # checkpoint interval (steps)
     out: str = "lfm.ckpt"  # checkpoint folder (written atomically)
-    metrics: str = ""  # metrics.jsonl path; "" = <out>.metrics.jsonl beside out (as csd.py), copied into each checkpoint
+    metrics: str = ""  # metrics.jsonl path; "" = <out>.metrics.jsonl beside out (as csd.py), copied into each
+    #                    checkpoint
     # run control
     stop_after: int = 0  # stop (and save) once this step is reached, as if interrupted; 0 = run to `steps`
     num_workers: int = 4  # DataLoader worker processes decoding images
@@ -169,7 +170,8 @@ class TrainConfig:
                                    also_skip=MODEL_FLAGS_SKIP)
         train = {f.name for f in fields(cls)}
         try:
-            cfg = cfg.resolved({k for k in given if k in train}, print if int(os.environ.get("RANK", "0")) == 0 else None)
+            say = print if int(os.environ.get("RANK", "0")) == 0 else None
+            cfg = cfg.resolved({k for k in given if k in train}, say)
         except ValueError as e:
             raise SystemExit(f"{cls.prog}: {e}") from None
         return cfg, {k: v for k, v in given.items() if k not in train}

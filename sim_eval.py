@@ -122,6 +122,11 @@ class EvalConfig:
         """The closed-loop wrapper around a --policy model checkpoint: ModelPolicy (analysis/prior_eval.py: its own)."""
         return ModelPolicy
 
+    @classmethod
+    def from_args(cls, argv: list[str] | None = None) -> "EvalConfig":
+        """The flags of this config class (a study's subclass adds its own), with its module's docstring as --help."""
+        return runtime.parse(cls, argv, doc=sys.modules[cls.__module__].__doc__ or "")[0]
+
     def env_class(self) -> type:
         """The tabletop simulator class: tabletop.TabletopEnv (analysis/approach_eval.py: a subclass that also
         tracks the approach); LIBERO's is always libero_env.LiberoEnv."""
@@ -530,11 +535,10 @@ def run_config(cfg: EvalConfig, argv: list[str]) -> dict:
             "world_size": int(os.environ.get("WORLD_SIZE", "1")), "versions": versions, "checkpoint": ckpt}
 
 
-def main(argv: list[str] | None = None, cls: type = EvalConfig, doc: str = __doc__) -> dict | None:
-    """The command line -> run_eval. A study's entry point passes its EvalConfig subclass and its docstring (the
-    --help text): analysis/prior_eval.py, analysis/approach_eval.py."""
+def main(argv: list[str] | None = None) -> dict | None:
+    """The command line -> run_eval (a study's entry point does the same with its EvalConfig subclass)."""
     argv = sys.argv[1:] if argv is None else argv
-    return run_eval(parse_args(argv, cls, doc), argv)
+    return run_eval(EvalConfig.from_args(argv), argv)
 
 
 def run_eval(cfg: EvalConfig, argv: list[str]) -> dict | None:
@@ -571,8 +575,8 @@ def run_eval(cfg: EvalConfig, argv: list[str]) -> dict | None:
     return out
 
 
-def parse_args(argv: list[str] | None = None, cls: type = EvalConfig, doc: str = __doc__) -> EvalConfig:
-    return runtime.parse(cls, argv, doc=doc)[0]
+def parse_args(argv: list[str] | None = None) -> EvalConfig:
+    return EvalConfig.from_args(argv)
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ written before this moved out of sim_eval.py carry the same fields from sim_eval
     python -m analysis.approach_eval --ckpt runs/spatial100.ckpt --suite tabletop_spatial --seed 10
     python -m analysis.approach_eval --policy expert --suite tabletop_all   # the scripted expert's approach
 """
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -125,7 +126,8 @@ class ApproachEvalConfig(sim_eval.EvalConfig):
 
 
 def main(argv: list[str] | None = None) -> dict | None:
-    return sim_eval.main(argv, ApproachEvalConfig, __doc__)
+    argv = sys.argv[1:] if argv is None else argv
+    return sim_eval.run_eval(ApproachEvalConfig.from_args(argv), argv)
 
 
 if __name__ == "__main__":

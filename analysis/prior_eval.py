@@ -15,6 +15,7 @@ way.
     python -m analysis.prior_eval --ckpt lfm.ckpt --workers 2 --json results/studies/zprior/lfm_zprior.json
     python -m analysis.prior_eval --ckpt runs/spatial100.ckpt --suite tabletop_spatial --demo_layouts demos/spatial100
 """
+import sys
 from dataclasses import dataclass
 
 import torch
@@ -54,7 +55,8 @@ class PriorZPolicy(sim_eval.ModelPolicy):
 
 
 def main(argv: list[str] | None = None) -> dict | None:
-    return sim_eval.main(argv, PriorEvalConfig, __doc__)
+    argv = sys.argv[1:] if argv is None else argv
+    return sim_eval.run_eval(PriorEvalConfig.from_args(argv), argv)
 
 
 if __name__ == "__main__":
