@@ -71,16 +71,8 @@ import data
 from model import count_params
 from sim import record
 from xsvla import augment, backbone, lerobot, runtime
-from xsvla.teacher import LABELS, LabelStore, flip_label, label_frames, make_teacher
-
-TRAIN_PROMPT = ("Identify the physical object that the instruction asks the robot to manipulate. "
-                "Return exactly one coarse position label from the predefined 3x3 spatial vocabulary.")
-EVAL_PROMPT = ("Look carefully at this image. The robot needs to {instruction}. Identify the physical object that "
-               "the instruction asks the robot to manipulate, not the robot arm, gripper, or destination container. "
-               "Return exactly one coarse position label from this list: 'top left', 'top center', 'top right', "
-               "'middle left', 'center', 'middle right', 'bottom left', 'bottom center', 'bottom right'. "
-               "Return only the label and no other text.")
-IMAGE_ONLY_PROMPT, IMAGE_ONLY_TARGET = "What does this image show?", "robot manipulation"
+from xsvla.teacher import (EVAL_PROMPT, IMAGE_ONLY_PROMPT, IMAGE_ONLY_TARGET, LABELS, TRAIN_PROMPT, LabelStore,
+                           flip_label, label_frames, make_teacher, tokenizer_corpus)
 
 
 # ----------------------------------------------------------------------------- the student's answers
@@ -359,10 +351,6 @@ def load_student(name: str, image_size: int, seed: int, corpus=(), pretrained: b
         raise SystemExit(f"--vlm {name}: {e}") from None
 
 
-def tiny_corpus(ds) -> list[str]:
-    return [TRAIN_PROMPT, EVAL_PROMPT, IMAGE_ONLY_PROMPT, IMAGE_ONLY_TARGET, *ds.tasks]
-
-
 def set_trainable(vlm, freeze_vision: bool) -> tuple[int, int]:
     """Freeze the vision encoder (paper) or not; returns (trainable, frozen) parameter counts."""
     vision = vlm.model.vision_model
@@ -422,8 +410,8 @@ def labels_on_all_ranks(cfg: CSDConfig, ds, device, rank: int, world: int) -> tu
 def build_student(cfg: CSDConfig, ds, device, resume: bool):
     """-> vlm, processor, trainable params, AdamW (state restored on --resume), start step."""
     out = Path(cfg.out)
-    vlm, processor = load_student(str(out) if resume else cfg.vlm, cfg.image_size, cfg.seed, tiny_corpus(ds),
-                                  cfg.pretrained or resume)
+    vlm, processor = load_student(str(out) if resume else cfg.vlm, cfg.image_size, cfg.seed,
+                                  tokenizer_corpus(ds.tasks), cfg.pretrained or resume)
     vlm.to(device).train()
     n_train, n_frozen = set_trainable(vlm, cfg.freeze_vision)
     if cfg.freeze_vision:

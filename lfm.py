@@ -70,7 +70,8 @@ from tqdm import tqdm
 import data
 import model
 from sim import record
-from xsvla import lerobot, runtime
+from xsvla import backbone, lerobot, runtime
+from xsvla.teacher import tokenizer_corpus
 
 # ----------------------------------------------------------------------------- config
 PAPER_STEPS, PAPER_KL_WARMUP = 160_000, 10_000  # App. A.2
@@ -291,7 +292,11 @@ def build_policy(cfg: TrainConfig, overrides: dict, ds, image_keys: list[str], s
         mcfg = model.XSVLAConfig.preset(cfg.preset, **({"vlm": init} if init else {}), **overrides, **dims)
         check_stats(stats, mcfg, cfg.state_key, cfg.action_key, f"dataset {ds.root}")
         torch.manual_seed(cfg.seed)  # the random parts (tiny VLM, expert, CVAE) start the same for a seed
-        policy = model.XSVLA(mcfg)
+        # without --init, the VLM's tokenizer learns what the CSD student's learns (the prompts and this dataset's
+        # instructions), so every row of the embedded default tokenizes alike and differs only in its weights
+        vlm = None if init else backbone.load_vlm(mcfg.vlm, mcfg.image_size, extra_corpus=tokenizer_corpus(ds.tasks),
+                                                  pretrained=mcfg.pretrained)
+        policy = model.XSVLA(mcfg, *(vlm or ()))
         if init:
             print(model.format_transfer_report(model.load_csd_backbone(policy, init), init))
     except (TypeError, ValueError, OSError) as e:

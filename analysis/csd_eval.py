@@ -34,9 +34,9 @@ from tqdm import tqdm
 from analysis.csd_report import baseline_label, run_md
 from sim import record
 from xsvla import lerobot, runtime
-from xsvla.teacher import quantize
+from xsvla.teacher import quantize, tokenizer_corpus
 from csd import (LABELS, CSDConfig, load_student, manifest_row, natural_manifest, parse_config, parse_label, predict,
-                 prepare_labels, score, tiny_corpus)
+                 prepare_labels, score)
 
 
 @dataclass
@@ -214,7 +214,8 @@ def score_checkpoint(cfg: DiagnosticsConfig, given: dict | None = None) -> dict:
     folder = Path(cfg.eval_out)
     manifests = load_manifests(ds, held, cfg, folder)
     base = cfg.compare or cfg.vlm
-    untrained = load_student(base, cfg.image_size, cfg.seed, tiny_corpus(ds), cfg.pretrained or bool(cfg.compare))
+    untrained = load_student(base, cfg.image_size, cfg.seed, tokenizer_corpus(ds.tasks),
+                             cfg.pretrained or bool(cfg.compare))
     models = {"model": load_student(str(ckpt), 0, cfg.seed), "untrained": untrained}
     res = {"checkpoint": str(ckpt), "untrained_model": base, "compare": bool(cfg.compare), "dataset": str(ds.root),
            "layouts": record.recorded_layouts(ds.info), "teacher": cfg.teacher, "eval_prompt": cfg.eval_prompt,

@@ -10,12 +10,14 @@ from pathlib import Path
 import pytest
 import torch
 
+import csd
 import data
 import lfm
 import model
 from synthetic import write_random_dataset
 from analysis import bench
 from xsvla import backbone, lerobot, runtime
+from xsvla.teacher import tokenizer_corpus
 
 ROOT = Path(__file__).resolve().parents[1]
 TASKS = ["pick up the red cube and place it on the plate", "put the blue cylinder in the bowl"]
@@ -264,6 +266,19 @@ def test_init_from_csd_checkpoint_prints_the_transfer_report(dataset, tmp_path, 
     with pytest.raises(SystemExit) as e:
         run(dataset, tmp_path / "c.ckpt", "--init", str(tmp_path / "nowhere"))
     assert "--init" in str(e.value)
+
+
+def test_every_row_tokenizes_alike_whatever_its_initialisation(dataset, straight):
+    # --init none builds the tokenizer the CSD student has on this dataset (its prompts and instructions), so the
+    # ablation's rows from random weights and from a student differ in weights only
+    fresh = model.XSVLA.from_pretrained(str(straight)).processor.tokenizer
+    ds = lerobot.LeRobotDataset(dataset)
+    _, student = csd.load_student("tiny", 32, 0, tokenizer_corpus(ds.tasks))
+    bpe = lambda tok: json.loads(tok.backend_tokenizer.to_str())["model"]  # vocabulary and merges
+    assert bpe(fresh) == bpe(student.tokenizer) and fresh.get_vocab() == student.tokenizer.get_vocab()
+    plain = backbone.build_tiny_tokenizer()  # the tokenizer such a row had before: other ids, longer prompts
+    assert fresh(TASKS[0])["input_ids"] != plain(TASKS[0])["input_ids"]
+    assert len(fresh(csd.TRAIN_PROMPT)["input_ids"]) < len(plain(csd.TRAIN_PROMPT)["input_ids"])
 
 
 def test_init_refuses_a_policy_checkpoint(dataset, straight, tmp_path):

@@ -1,4 +1,5 @@
-"""CSD's labels: the paper's 3x3 vocabulary and the teachers that produce it (Method §Stage 1, App. A.1).
+"""CSD's labels and prompts: the paper's 3x3 vocabulary, the teachers that produce it and the prompts the student
+answers (Method §Stage 1, App. A.1, App. B).
 
 A teacher gives, for one frame and its instruction, the image-plane center (x, y) in [0, 1000] of the object the
 robot should manipulate next and a confidence c; `label_frames` keeps c >= 0.5 and quantises the center to one of
@@ -12,7 +13,8 @@ re-run with the same teacher reuses it. Two teachers:
   frame with TEACHER_PROMPT, greedy; `parse_teacher_output` turns what it prints into numbers or a counted reason.
 
 Choices where the paper is silent: the prompt's wording (its content is the paper's); JSON is enforced by the
-parser, not by constrained decoding. The student side (prompts, training, App. B) is csd.py.
+parser, not by constrained decoding. The student's prompts are here so that lfm.py's tokenizer can learn them
+(`tokenizer_corpus`); the student's training and App. B are csd.py.
 """
 from __future__ import annotations
 
@@ -42,6 +44,25 @@ TEACHER_PROMPT = (
     "object of the earliest unfinished operation that is visible in this image. Answer with JSON only, exactly "
     '{{"x": <int 0-1000>, "y": <int 0-1000>, "confidence": <float 0-1>}}, where x, y are the center of that '
     "object in this image normalised to [0, 1000] (x to the right, y downwards) and confidence is how sure you are.")
+
+
+# the student's prompts (Method §Stage 1: image + instruction -> one label; App. B's evaluation prompt; the image-only
+# ablation's caption task). The wording is ours where the paper gives only the content.
+TRAIN_PROMPT = ("Identify the physical object that the instruction asks the robot to manipulate. "
+                "Return exactly one coarse position label from the predefined 3x3 spatial vocabulary.")
+EVAL_PROMPT = ("Look carefully at this image. The robot needs to {instruction}. Identify the physical object that "
+               "the instruction asks the robot to manipulate, not the robot arm, gripper, or destination container. "
+               "Return exactly one coarse position label from this list: 'top left', 'top center', 'top right', "
+               "'middle left', 'center', 'middle right', 'bottom left', 'bottom center', 'bottom right'. "
+               "Return only the label and no other text.")
+IMAGE_ONLY_PROMPT, IMAGE_ONLY_TARGET = "What does this image show?", "robot manipulation"
+
+
+def tokenizer_corpus(instructions) -> list[str]:
+    """What a tiny tokenizer learns beside its fixed vocabulary (backbone.tiny_corpus): the student's prompts and
+    the dataset's instructions. csd.py and lfm.py --init none both pass it, so every row of the embedded default
+    tokenizes with the same tokenizer whatever its initialisation."""
+    return [TRAIN_PROMPT, EVAL_PROMPT, IMAGE_ONLY_PROMPT, IMAGE_ONLY_TARGET, *instructions]
 
 
 # ----------------------------------------------------------------------------- the 3x3 vocabulary
