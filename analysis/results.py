@@ -27,6 +27,9 @@ Writes:
     results/RESULTS.md                the tables under a "# Results" title (also printed to stdout)
     results/success.png               success per suite, one row per run on all four suites: rate and 95 % Wilson
                                       interval (PIL)
+    results/ablation.json             Table 2's rows at the level of training seeds (ablation_summary): each row's
+                                      seeds in results/sim/ (average, suites, commands), mean and 95 % t interval
+                                      over seeds, the paper's comparisons tested with the seed as the unit
     README.md                         the text between <!-- results:begin --> and <!-- results:end -->: the paper's
                                       rows on the default protocol only (the anchors and Table 2's ablation,
                                       HEADLINE), the figure and a link to
@@ -44,6 +47,9 @@ Choices:
   where both sides ran the same episodes (file by file: suite, task, episode seed, init state) they add the episodes
   won by one side only and the exact two-sided McNemar p-value on them. Pooled files count as one sample either way, so
   neither figure holds the seed-to-seed spread of training.
+- The seed table and results/ablation.json take each training seed as one sample (analysis/seeds.py): the mean
+  and t interval over seeds, Welch's test and the exact permutation test over seeds, the smallest difference
+  detectable at the pooled seed-to-seed spread; the pooled-episode McNemar test stays as a secondary column.
 - Paper numbers (PAPER_LIBERO, csd_report.PAPER_CSD) are LIBERO and Qwen3-VL-4B labels: a different benchmark and teacher.
 
 Run:
@@ -61,7 +67,7 @@ import statistics
 from dataclasses import dataclass
 from pathlib import Path
 
-from analysis import claims
+from analysis import claims, seeds
 from analysis.csd_report import code, csd_md, pct, table
 from sim.results_format import GRASP_STAGES, NUM, REACHED, check_schema, validate_results, wilson
 from xsvla import runtime
@@ -81,6 +87,14 @@ SIM_FOLDERS = ("sim", "studies", "superseded")  # under --results: the sim_eval.
 COLUMNS = ("Spatial", "Object", "Goal", "Long")
 SUFFIX = {"spatial": "Spatial", "object": "Object", "goal": "Goal", "long": "Long", "10": "Long"}  # tabletop_/libero_
 FAILURES = ("wrong_object", "nothing_grasped", "dropped", "other")
+ABLATION = ("vanilla", "lfm_only", "image_only", "csd_only", "xsvla")  # Table 2's rows, each on several seeds
+COMPARISONS = (("lfm_only", "vanilla", "LFM only vs vanilla"), ("csd_only", "vanilla", "CSD w/o LFM vs vanilla"),
+               ("xsvla", "vanilla", "XS-VLA vs vanilla"), ("xsvla", "lfm_only", "XS-VLA vs LFM only (what CSD adds)"),
+               ("xsvla", "csd_only", "XS-VLA vs CSD w/o LFM (what LFM adds)"))  # the paper's comparisons (Table 2)
+# train_config fields that may differ between the seeds of one row (where a run was written or ran, not what it
+# learnt); every other field is the recipe, and a row whose seeds disagree on one is marked
+RUN_ONLY = {"seed", "out", "metrics", "command", "init_command", "init", "threads", "num_workers", "device", "dtype",
+            "precision", "resume", "step", "diagnose"}
 # Paper, LIBERO, success % and steps/episode. Per suite: Table 1 "Main results on LIBERO" (tab:main_results; the
 # vanilla row is Vanilla SmolVLA (0.25B)). Avg. and steps: Table 2 "Ablation study on LIBERO" (tab:ablation_libero),
 # which gives no per-suite split for the middle three rows and no steps for vanilla ("-").
@@ -339,6 +353,105 @@ def mcnemar(b: int, c: int) -> float:
     return min(1.0, 2 * sum(math.comb(n, i) for i in range(min(b, c) + 1)) / 2 ** n) if n else 1.0
 
 
+def row_seeds(runs: list[Run], row: str) -> list[tuple[int, Run]]:
+    """(training seed, run) of one ablation row: its files under results/sim/ (seed 0 the plain stem, seed N
+    <row>_s<N>), sorted by seed; a file whose checkpoint trained with another seed than its stem says stops the run."""
+    out = []
+    for r in runs:
+        m = SEED_ROW.fullmatch(r.stem)
+        if r.d is None or r.path.parent.name != "sim" or not (r.stem == row or (m and m[1] == row)):
+            continue
+        seed, ckpt = int(m[2]) if m and m[1] == row else 0, r.d["config"]["checkpoint"]
+        trained = ckpt["train_config"].get("seed") if ckpt else None
+        if trained != seed:
+            raise SystemExit(f"{r.path}: its stem names training seed {seed}, its checkpoint trained with {trained}")
+        out.append((seed, r))
+    return sorted(out, key=lambda x: x[0])
+
+
+def recipe(d: dict) -> dict:
+    """What a run's stage 2 learnt from: its train_config less RUN_ONLY, and whether it started from a CSD student."""
+    tc = d["config"]["checkpoint"]["train_config"]
+    return {**{k: v for k, v in tc.items() if k not in RUN_ONLY}, "from_student": tc.get("init", "none") != "none"}
+
+
+def ablation_summary(runs: list[Run]) -> dict:
+    """results/ablation.json: per row its seeds (average, suites, commands), mean and 95 % t interval over seeds;
+    per comparison of the paper the difference of means with tests whose unit is the seed (analysis/seeds.py),
+    and the pooled episodes as a secondary figure."""
+    rows, values = {}, {}
+    for row in ABLATION:
+        found = row_seeds(runs, row)
+        values[row] = [r.d["average"] for _, r in found]
+        recipes = [recipe(r.d) for _, r in found]
+        differ = sorted({k for rc in recipes for k in rc if any(rc.get(k) != o.get(k) for o in recipes)})
+        iv = seeds.interval(values[row])
+        rows[row] = {
+            "label": HEADLINE[row], "n_seeds": len(found), "mean": statistics.fmean(values[row]) if found else None,
+            "sd": statistics.stdev(values[row]) if len(found) > 1 else None, "ci95": list(iv[1:]) if iv else None,
+            "recipe_differs_in": differ,
+            "seeds": [{"seed": s, "file": r.path.as_posix(), "average": r.d["average"],
+                       "suites": {c: v[0] for c, v in rates(r.d).items() if c != "Avg"},
+                       "precision": r.d["config"]["checkpoint"]["train_config"].get("precision"),
+                       "commands": [c for c in (r.d["config"]["checkpoint"]["train_config"].get("init_command"),
+                                                r.d["config"]["checkpoint"]["train_config"].get("command"),
+                                                r.d["config"]["command"]) if c]} for s, r in found]}
+    sd = seeds.pooled_sd(list(values.values()))
+    files = {r.stem: r.d for r in runs if r.d}
+    comparisons = []
+    for a, b, what in COMPARISONS:
+        va, vb = values[a], values[b]
+        rec = {"a": a, "b": b, "measures": what, "paper_points": round(PAPER_LIBERO[a][5] - PAPER_LIBERO[b][5], 1),
+               "n_a": len(va), "n_b": len(vb),
+               "points": 100 * (statistics.fmean(va) - statistics.fmean(vb)) if va and vb else None,
+               "welch_p": seeds.welch_p(va, vb), "permutation_p": seeds.permutation_p(va, vb),
+               "permutation_floor": seeds.permutation_floor(len(va), len(vb)) if va and vb else None,
+               "detectable_points": None, "detectable_points_3_seeds": None, "pooled_episodes": None}
+        if sd:
+            d = seeds.detectable(sd, len(va), len(vb)) if va and vb else None
+            rec["detectable_points"] = 100 * d if d else None
+            rec["detectable_points_3_seeds"] = 100 * seeds.detectable(sd, 3, 3)
+        shared = sorted({s for s, _ in row_seeds(runs, a)} & {s for s, _ in row_seeds(runs, b)})
+        if shared:  # the same seeds on both sides, each pair on the same episodes: McNemar over all of them
+            stem = lambda row, s: row if s == 0 else f"{row}_s{s}"
+            sa, sb = tuple(stem(a, s) for s in shared), tuple(stem(b, s) for s in shared)
+            oa, ob = outcomes(files, sa, "Avg"), outcomes(files, sb, "Avg")
+            if oa and oa.keys() == ob.keys():
+                only_a, only_b = sum(oa[k] and not ob[k] for k in oa), sum(ob[k] and not oa[k] for k in oa)
+                rec["pooled_episodes"] = {"seeds": shared, "episodes": len(oa), "a_successes": sum(oa.values()),
+                                          "b_successes": sum(ob.values()), "mcnemar_p": mcnemar(only_a, only_b)}
+        comparisons.append(rec)
+    return {"unit": "training seed (both stages' --seed); a sample is one seed's average over its 400 episodes",
+            "seed_sd_pooled": sd, "alpha": seeds.ALPHA, "power": seeds.POWER, "rows": rows,
+            "comparisons": comparisons}
+
+
+def seeds_md(summary: dict) -> list[str]:
+    """RESULTS.md's seed-level table and tests (the same figures as results/ablation.json)."""
+    pc = lambda v: "-" if v is None else f"{100 * v:.1f}"
+    pv = lambda v: "-" if v is None else f"{v:.2g}"
+    rows = [[r["label"], str(r["n_seeds"]), ", ".join(f"{100 * s['average']:.1f}" for s in r["seeds"]) or "not run",
+             pc(r["mean"]), f"[{pc(r['ci95'][0])}, {pc(r['ci95'][1])}]" if r["ci95"] else "-",
+             ", ".join(r["recipe_differs_in"]) or "-"] for r in summary["rows"].values()]
+    tests = [[c["measures"], f"{c['n_a']} vs {c['n_b']}", "-" if c["points"] is None else f"{c['points']:+.1f}",
+              pv(c["welch_p"]), f"{pv(c['permutation_p'])} (floor {pv(c['permutation_floor'])})",
+              *("-" if v is None else "> 100" if v > 100 else f"{v:.0f}"
+                for v in (c["detectable_points"], c["detectable_points_3_seeds"])),
+              f"{c['paper_points']:+.1f}",
+              "-" if not c["pooled_episodes"] else f"{c['pooled_episodes']['a_successes']} vs "
+              f"{c['pooled_episodes']['b_successes']} of {c['pooled_episodes']['episodes']}, McNemar p = "
+              f"{c['pooled_episodes']['mcnemar_p']:.2g}"] for c in summary["comparisons"]]
+    sd = summary["seed_sd_pooled"]
+    return [*table(["row (results/sim/)", "seeds", "average % per seed", "mean %", "95 % interval over seeds",
+                    "recipe differs between seeds in"], rows),
+            f"Seed-to-seed standard deviation, pooled over the rows with two or more seeds: "
+            f"{'-' if sd is None else f'{100 * sd:.1f} points'}. Tests take the seed as the unit (analysis/seeds.py); "
+            "the pooled-episode McNemar test, last column, measures evaluation noise only.", "",
+            *table(["comparison", "seeds", "difference (points)", "Welch p", "exact permutation p",
+                    "detectable at these seeds", "detectable at 3 + 3 seeds", "paper (LIBERO)",
+                    "pooled episodes (secondary)"], tests)]
+
+
 def load_claims(path: Path) -> list[claims.Claim]:
     """The claims file (analysis/claims.py's format); a malformed one is one line naming it."""
     return claims.parse(checked(path, lambda d: claims.parse(d, PAPER_LIBERO), "a claims file"), PAPER_LIBERO)
@@ -465,10 +578,11 @@ def readme_md(runs, results_dir: Path, base: Path) -> str:
         f"[results/RESULTS.md]({link(results_dir / 'RESULTS.md')}).", ""])
 
 
-def render(runs, csd, latent, results_dir: Path, base: Path, claim_list=()) -> str:
+def render(runs, csd, latent, results_dir: Path, base: Path, claim_list=(), summary=None) -> str:
     """results/RESULTS.md: every table, the claim lines those of claim_list; links relative to base (the folder of
     the file it goes into)."""
     link = lambda p: Path(os.path.relpath(p, base)).as_posix()
+    summary = summary or ablation_summary(runs)
     return "\n".join([
         f"<!-- generated by `python -m analysis.results` from {results_dir.as_posix()}/; edit the JSON, not this text -->", "",
         "### Closed-loop success on the embedded tabletop suites", "",
@@ -487,6 +601,7 @@ def render(runs, csd, latent, results_dir: Path, base: Path, claim_list=()) -> s
         "object's base, centred on it; the offset at the first pinch is the eef's horizontal distance from the "
         "object's center (files written since it was recorded).", "", *grasp_md(runs),
         "### Paper, LIBERO — a different benchmark (Tables 1 and 2)", "", *paper_md(),
+        "### The ablation at the level of training seeds", "", *seeds_md(summary),
         "### Claims, embedded suite against the paper", "", *claims_md(runs, claim_list),
         "### CSD diagnostics (App. B) beside the paper's", "", *csd_md(csd, link),
         "### Latent analysis (not in the paper)", "", *latent_md(latent, link),
@@ -554,10 +669,12 @@ def main(argv: list[str] | None = None) -> str:
     claim_list = load_claims(Path(cfg.claims) if cfg.claims else CLAIMS_FILE)
     root.mkdir(parents=True, exist_ok=True)
     success_png(runs, root / "success.png")
-    body = render(runs, csd, latent, root, root, claim_list)
+    summary = ablation_summary(runs)
+    (root / "ablation.json").write_text(json.dumps(summary, indent=1) + "\n")
+    body = render(runs, csd, latent, root, root, claim_list, summary)
     (root / "RESULTS.md").write_text("# Results\n\n" + body)
     print(body)
-    print(f"tables -> {root / 'RESULTS.md'}, figure -> {root / 'success.png'}")
+    print(f"tables -> {root / 'RESULTS.md'}, figure -> {root / 'success.png'}, seeds -> {root / 'ablation.json'}")
     if cfg.readme:
         readme = Path(cfg.readme)
         update_readme(readme, readme_md(runs, root, readme.parent))

@@ -375,3 +375,30 @@ def test_a_rows_training_seeds_and_longer_budgets_join_the_readme_table_after_it
     assert labels[at + 1:at + 3] == ["CSD w/o LFM, seed 1", "CSD w/o LFM, seed 2"]  # seeds in order, after their row
     assert row(md, "CSD w/o LFM, seed 1")[4] == "100 [72, 100]" and "vanilla, --budget 3h" in labels
     assert not any("vanilla_1h_s1" in l for l in labels)
+
+
+def test_ablation_json_takes_the_training_seed_as_the_unit(tree):
+    # two seeds of XS-VLA (CSD-initialised) and two of vanilla (results/sim/), one of them at another step count
+    xs = {**TRAIN, "init": "csd.ckpt", "no_latent": False}
+    write(tree / "results/sim/xsvla.json", sim_json({**ALL, "tabletop_goal": 10}, xs))
+    write(tree / "results/sim/xsvla_s1.json", sim_json(ALL, {**xs, "seed": 1}))
+    van = {**TRAIN, "init": "none"}
+    write(tree / "results/sim/vanilla.json", sim_json({**ALL, "tabletop_object": 9}, van))
+    write(tree / "results/sim/vanilla_s1.json", sim_json({**ALL, "tabletop_spatial": 0}, {**van, "seed": 1, "steps": 10}))
+    write(tree / "results/superseded/x/xsvla_s2.json", sim_json(ALL, {**xs, "seed": 2}))  # not a current row
+    results.main(["--results", str(tree / "results"), "--readme", ""])
+    summary = json.loads((tree / "results/ablation.json").read_text())
+    rows = summary["rows"]
+    assert [s["seed"] for s in rows["xsvla"]["seeds"]] == [0, 1] and rows["lfm_only"]["n_seeds"] == 0
+    assert rows["xsvla"]["mean"] == pytest.approx(statistics.fmean([28 / 40, 18 / 40]))
+    assert rows["vanilla"]["recipe_differs_in"] == ["steps"] and rows["xsvla"]["recipe_differs_in"] == []
+    cmp = next(c for c in summary["comparisons"] if (c["a"], c["b"]) == ("xsvla", "vanilla"))
+    assert cmp["points"] == pytest.approx(100 * (23 / 40 - 16 / 40)) and cmp["paper_points"] == 7.5
+    assert cmp["permutation_p"] == pytest.approx(1 / 3) and cmp["permutation_floor"] == pytest.approx(1 / 3)
+    assert cmp["pooled_episodes"] == {"seeds": [0, 1], "episodes": 80, "a_successes": 46, "b_successes": 32,
+                                      "mcnemar_p": pytest.approx(results.mcnemar(14, 0))}
+    assert summary["seed_sd_pooled"] > 0 and cmp["detectable_points_3_seeds"] > 0
+    assert "### The ablation at the level of training seeds" in (tree / "results/RESULTS.md").read_text()
+    write(tree / "results/sim/xsvla_s1.json", sim_json(ALL, xs))  # seed 0's checkpoint under seed 1's name
+    with pytest.raises(SystemExit, match="training seed 1, its checkpoint trained with 0"):
+        results.main(["--results", str(tree / "results"), "--readme", ""])
