@@ -93,7 +93,9 @@ PRESETS = {
                  eval_batches=4, save_every=500, num_workers=0),
 }
 # Named step counts for the tiny preset, each named for the time it took on the slowest 2-core CPU measured (fp32,
-# 1.5 steps/s at batch 32; docs/MEASUREMENTS.md). `default` is the preset's own.
+# 1.5 steps/s at batch 32; docs/MEASUREMENTS.md). `default` is the preset's own (10,000 steps: one hour with csd.py
+# where the CPU multiplies bf16, about two in fp32); `1h` is the earlier default's hour, now shorter than it, kept so
+# that the logged runs rerun.
 BUDGETS = {"default": {}, "1h": dict(steps=5000), "3h": dict(steps=16000)}
 SMOKE = dict(steps=4, batch_size=2, warmup_steps=2, eval_every=2, eval_batches=1, save_every=2, num_workers=0)
 
