@@ -384,7 +384,8 @@ def ablation_summary(runs: list[Run]) -> dict:
         found = row_seeds(runs, row)
         values[row] = [r.d["average"] for _, r in found]
         recipes = [recipe(r.d) for _, r in found]
-        differ = sorted({k for rc in recipes for k in rc if any(rc.get(k) != o.get(k) for o in recipes)})
+        common = set.intersection(*(set(rc) for rc in recipes)) if recipes else set()  # a field a file predates
+        differ = sorted(k for k in common if any(rc[k] != recipes[0][k] for rc in recipes))  # or outlived: not compared
         iv = seeds.interval(values[row])
         rows[row] = {
             "label": HEADLINE[row], "n_seeds": len(found), "mean": statistics.fmean(values[row]) if found else None,
