@@ -144,7 +144,8 @@ def use_bf16(dtype: str, device: torch.device) -> bool:
     """--dtype auto | fp32 | bf16 (autocast) for lfm.py and csd.py. auto: bf16 on CUDA where supported, and on a
     CPU with bf16 matmuls (cpu_bf16_matmul), at either scale: the paper geometry's step about 3.5x fp32 with AMX, the
     tiny policy's lfm.py loop 1.2x and the tiny CSD step 1.3-1.6x with AVX-512 BF16, at the same held-out loss
-    (docs/MEASUREMENTS.md). fp32 elsewhere: on an AVX2-only CPU bf16 is converted, and was about 2x slower."""
+    (docs/MEASUREMENTS.md). fp32 elsewhere: on an AVX2-only CPU bf16 is converted, 2-16x slower (the tiny train step
+    6.6 s against 0.40 s in fp32 on one such EPYC)."""
     if dtype != "auto":
         return dtype == "bf16"
     if device.type == "cuda":
