@@ -379,10 +379,10 @@ def ablation_summary(runs: list[Run]) -> dict:
     """results/ablation.json: per row its seeds (average, suites, commands), mean and 95 % t interval over seeds;
     per comparison of the paper the difference of means with tests whose unit is the seed (analysis/seeds.py),
     and the pooled episodes as a secondary figure."""
-    rows, values = {}, {}
+    rows, values, stems = {}, {}, {}
     for row in ABLATION:
         found = row_seeds(runs, row)
-        values[row] = [r.d["average"] for _, r in found]
+        values[row], stems[row] = [r.d["average"] for _, r in found], {s: r.stem for s, r in found}
         recipes = [recipe(r.d) for _, r in found]
         common = set.intersection(*(set(rc) for rc in recipes)) if recipes else set()  # a field a file predates
         differ = sorted(k for k in common if any(rc[k] != recipes[0][k] for rc in recipes))  # or outlived: not compared
@@ -393,10 +393,10 @@ def ablation_summary(runs: list[Run]) -> dict:
             "recipe_differs_in": differ,
             "seeds": [{"seed": s, "file": r.path.as_posix(), "average": r.d["average"],
                        "suites": {c: v[0] for c, v in rates(r.d).items() if c != "Avg"},
-                       "precision": r.d["config"]["checkpoint"]["train_config"].get("precision"),
-                       "commands": [c for c in (r.d["config"]["checkpoint"]["train_config"].get("init_command"),
-                                                r.d["config"]["checkpoint"]["train_config"].get("command"),
-                                                r.d["config"]["command"]) if c]} for s, r in found]}
+                       "precision": tc.get("precision"),
+                       "commands": [c for c in (tc.get("init_command"), tc.get("command"), r.d["config"]["command"])
+                                    if c]}
+                      for s, r in found for tc in [r.d["config"]["checkpoint"]["train_config"]]]}
     sd = seeds.pooled_sd(list(values.values()))
     files = {r.stem: r.d for r in runs if r.d}
     comparisons = []
@@ -412,11 +412,10 @@ def ablation_summary(runs: list[Run]) -> dict:
             d = seeds.detectable(sd, len(va), len(vb)) if va and vb else None
             rec["detectable_points"] = 100 * d if d else None
             rec["detectable_points_3_seeds"] = 100 * seeds.detectable(sd, 3, 3)
-        shared = sorted({s for s, _ in row_seeds(runs, a)} & {s for s, _ in row_seeds(runs, b)})
+        shared = sorted(stems[a].keys() & stems[b].keys())
         if shared:  # the same seeds on both sides, each pair on the same episodes: McNemar over all of them
-            stem = lambda row, s: row if s == 0 else f"{row}_s{s}"
-            sa, sb = tuple(stem(a, s) for s in shared), tuple(stem(b, s) for s in shared)
-            oa, ob = outcomes(files, sa, "Avg"), outcomes(files, sb, "Avg")
+            oa = outcomes(files, tuple(stems[a][s] for s in shared), "Avg")
+            ob = outcomes(files, tuple(stems[b][s] for s in shared), "Avg")
             if oa and oa.keys() == ob.keys():
                 only_a, only_b = sum(oa[k] and not ob[k] for k in oa), sum(ob[k] and not oa[k] for k in oa)
                 rec["pooled_episodes"] = {"seeds": shared, "episodes": len(oa), "a_successes": sum(oa.values()),

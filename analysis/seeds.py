@@ -31,8 +31,9 @@ def interval(values: list[float]) -> tuple[float, float, float] | None:
     fewer than two seeds."""
     if len(values) < 2:
         return None
-    m, half = statistics.fmean(values), float(stats.t.ppf(1 - ALPHA / 2, len(values) - 1)) * statistics.stdev(values)
-    return m, max(0.0, m - half / math.sqrt(len(values))), min(1.0, m + half / math.sqrt(len(values)))
+    n, m = len(values), statistics.fmean(values)
+    half = float(stats.t.ppf(1 - ALPHA / 2, n - 1)) * statistics.stdev(values) / math.sqrt(n)
+    return m, max(0.0, m - half), min(1.0, m + half)
 
 
 def permutation_p(a: list[float], b: list[float]) -> float | None:
