@@ -33,10 +33,10 @@ Protocol (choices where the paper is silent, with their source):
 - Failure reasons: tabletop env.failure_reason() ("wrong_object", "nothing_grasped", "dropped", "other");
   LIBERO has no such analysis: "timeout".
 - Per episode the results JSON records episode, init_state, seed, steps, success, reason and error. Studies
-  extend the protocol through EvalConfig's methods, never its loop: policy_class() (analysis/prior_eval.py,
-  z ~ N(0, I) per chunk); env_class(), episode_fields() and suite_fields() (analysis/approach_eval.py: which
-  object the gripper reached first and how far its grasp got; results files written before that moved carry
-  those fields from this script itself).
+  extend the protocol through EvalConfig's methods, never its loop: load_policy() and checkpoint_record()
+  (analysis/prior_eval.py, z ~ N(0, I) per chunk; analysis/peer_eval.py, a LeRobot policy served over a pipe);
+  env_class(), episode_fields() and suite_fields() (analysis/approach_eval.py: which object the gripper reached
+  first and how far its grasp got; results files written before that moved carry those fields from this script).
 - --layouts libero|random (tabletop; sim/tabletop.py's docstring): the layout protocol, "libero" by default. The
   results JSON records it ("layouts") beside the checkpoint's demonstrations' protocol ("train_layouts", from
   lfm.py's train config), and a "layouts_note" (also printed) when the two differ.
@@ -117,10 +117,21 @@ class EvalConfig:
 
     prog = "sim_eval.py"  # the script its results' command names (a class attribute, not a flag)
 
-    # the extension point of this protocol: a study's config subclass overrides these methods (and prog)
-    def policy_class(self) -> type:
-        """The closed-loop wrapper around a --policy model checkpoint: ModelPolicy (analysis/prior_eval.py: its own)."""
-        return ModelPolicy
+    # the extension points of this protocol: a study's config subclass overrides these methods (and prog)
+    def load_policy(self, device: str):
+        """The closed-loop policy of --policy model: ModelPolicy around lfm.py's checkpoint (analysis/prior_eval.py:
+        its own wrapper; analysis/peer_eval.py: a LeRobot checkpoint served from its own environment)."""
+        return ModelPolicy(load_checkpoint(self.ckpt, device), self.n_action_steps, self.num_steps, device,
+                           self.binary_gripper)
+
+    def checkpoint_record(self) -> dict:
+        """What the results record of --ckpt (--policy model), read without loading weights; the clear "no
+        checkpoint" exit before any worker starts."""
+        check_checkpoint(self.ckpt)
+        raw = json.loads((Path(self.ckpt) / "config.json").read_text())
+        return {"path": str(Path(self.ckpt).resolve()), "model_config": raw.get("xsvla"),
+                "train_config": raw.get("train_config") or None,
+                "n_action_steps": self.n_action_steps or model.as_recorded(raw)[0]["n_action_steps"]}  # executed
 
     @classmethod
     def from_args(cls, argv: list[str] | None = None) -> "EvalConfig":
@@ -222,11 +233,15 @@ class ExpertPolicy(BlindPolicy):
         return self.expert.act(env)
 
 
-def load_checkpoint(path: str, device: str):
-    """model.load_policy, for the simulators' 8-D state, 7-D action and two cameras."""
+def check_checkpoint(path: str):
     if not (Path(path) / "config.json").is_file():
         raise SystemExit(f"--ckpt {path}: no checkpoint there (expected a folder with config.json written by "
                          f"`python lfm.py`); train one or pass --policy expert|random")
+
+
+def load_checkpoint(path: str, device: str):
+    """model.load_policy, for the simulators' 8-D state, 7-D action and two cameras."""
+    check_checkpoint(path)
     return model.load_policy(path, device, want={"state_dim": 8, "action_dim": 7, "num_cameras": 2})
 
 
@@ -276,12 +291,11 @@ class ModelPolicy:
 
 
 def build_policy(cfg: EvalConfig):
-    """The closed-loop policy of cfg; for --policy model, cfg.policy_class() around the checkpoint."""
+    """The closed-loop policy of cfg; for --policy model, cfg.load_policy() on this rank's device."""
     if cfg.policy != "model":
         return ExpertPolicy() if cfg.policy == "expert" else RandomPolicy()
     local = int(os.environ.get("LOCAL_RANK", 0)) % max(1, torch.cuda.device_count())  # torchrun: one GPU per rank
-    device = str(runtime.resolve_device(cfg.device, local))  # the training scripts' rule
-    return cfg.policy_class()(load_checkpoint(cfg.ckpt, device), cfg.n_action_steps, cfg.num_steps, device, cfg.binary_gripper)
+    return cfg.load_policy(str(runtime.resolve_device(cfg.device, local)))  # the training scripts' device rule
 
 
 # ----------------------------------------------------------------------------- episodes
@@ -522,15 +536,9 @@ def summarize(cfg: EvalConfig, results: list[dict], config: dict, timing: dict) 
     return out
 
 
-def run_config(cfg: EvalConfig, argv: list[str]) -> dict:
-    """Command line, flags, versions, checkpoint + train config (read without loading weights)."""
+def run_config(cfg: EvalConfig, argv: list[str], ckpt: dict | None) -> dict:
+    """Command line, flags, versions, the checkpoint's record (cfg.checkpoint_record())."""
     versions = {"python": sys.version.split()[0], "torch": torch.__version__, "mujoco": mujoco.__version__}
-    ckpt = None
-    if cfg.policy == "model":
-        raw = json.loads((Path(cfg.ckpt) / "config.json").read_text())
-        ckpt = {"path": str(Path(cfg.ckpt).resolve()), "model_config": raw.get("xsvla"),
-                "train_config": raw.get("train_config") or None,
-                "n_action_steps": cfg.n_action_steps or model.as_recorded(raw)[0]["n_action_steps"]}  # executed
     return {"command": runtime.command_line(cfg.prog, argv), "eval": dataclasses.asdict(cfg),
             "world_size": int(os.environ.get("WORLD_SIZE", "1")), "versions": versions, "checkpoint": ckpt}
 
@@ -543,8 +551,7 @@ def main(argv: list[str] | None = None) -> dict | None:
 
 def run_eval(cfg: EvalConfig, argv: list[str]) -> dict | None:
     """The evaluation cfg describes -> its results (rank 0; None elsewhere), written to --json and printed."""
-    if cfg.policy == "model" and not (Path(cfg.ckpt) / "config.json").is_file():
-        load_checkpoint(cfg.ckpt, "cpu")  # the clear "no checkpoint" message, before any worker starts
+    ckpt = cfg.checkpoint_record() if cfg.policy == "model" else None  # before any worker starts
     if any(s in LIBERO_STEP_LIMITS for s in expand_suites(cfg.suite)):
         import_libero()
     t0 = time.perf_counter()
@@ -560,7 +567,7 @@ def run_eval(cfg: EvalConfig, argv: list[str]) -> dict | None:
     timing = {"wall_s": wall, "setup_s": setup, "policy_s": pol, "sim_s": sim, "cpu_s": cpu, "steps": steps,
               "policy_ms_per_step": 1e3 * pol / max(steps, 1), "sim_ms_per_step": 1e3 * sim / max(steps, 1),
               "episodes_per_min": 60 * len(results) / max(wall, 1e-9)}
-    out = summarize(cfg, results, run_config(cfg, argv), timing)
+    out = summarize(cfg, results, run_config(cfg, argv, ckpt), timing)
     validate_results(out)
     if cfg.video_dir:
         for s in out["suites"]:

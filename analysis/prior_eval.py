@@ -29,8 +29,11 @@ class PriorEvalConfig(ApproachEvalConfig):
     latent: str = "prior"  # z at inference: prior (z ~ N(0, I) per chunk) | zero (the paper's: approach_eval's run)
     prog = "-m analysis.prior_eval"
 
-    def policy_class(self) -> type:
-        return PriorZPolicy if self.latent == "prior" else sim_eval.ModelPolicy
+    def load_policy(self, device: str):
+        if self.latent == "zero":
+            return super().load_policy(device)
+        return PriorZPolicy(sim_eval.load_checkpoint(self.ckpt, device), self.n_action_steps, self.num_steps, device,
+                            self.binary_gripper)
 
     def __post_init__(self):
         if self.latent not in ("zero", "prior"):

@@ -21,7 +21,9 @@ The format (`sim_eval.py --json`; RESULTS_SCHEMA, checked by validate_results):
      "average": float,                       # mean of the suites' success rates (the paper's "Avg.")
      "config": {"command": str, "eval": {...flags...}, "world_size": int, "versions": {...},
                 "checkpoint": null | {"path": str, "model_config": {...}, "train_config": {...} | null,
-                                      "n_action_steps": int (actions executed per chunk; newer files)}},
+                                      "n_action_steps": int (actions executed per chunk; newer files),
+                                      "lerobot": {...} (analysis/peer_eval.py: a LeRobot checkpoint's version,
+                                                  policy, config, train_config, train_command)}},
      "timing": {"wall_s", "setup_s", "policy_s", "sim_s", "cpu_s", "steps", "policy_ms_per_step",
                 "sim_ms_per_step", "episodes_per_min"}}
     # policy_s / sim_s / setup_s: wall seconds summed over processes (sim includes rendering); cpu_s: their CPU time
