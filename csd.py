@@ -376,7 +376,8 @@ def save_checkpoint(vlm, processor, out: Path, cfg: CSDConfig, step: int, optimi
 
 
 def train_batch(ds, items, weights, processor, cfg: CSDConfig, step: int, rank: int) -> dict:
-    """One batch, a pure function of (seed, rank, step): sampling and augmentation replay exactly on --resume."""
+    """One batch, a pure function of (seed, rank, step): sampling and augmentation replay exactly on --resume.
+    Its own streams, apart from the model's step seed (runtime.step_seed), as lfm.py's data order is."""
     g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + rank * 7919 + step)
     rng = np.random.default_rng([cfg.seed, rank, step])
     pick = torch.multinomial(weights, cfg.batch_size, replacement=True, generator=g).tolist()
@@ -582,7 +583,7 @@ def train(cfg: CSDConfig, command: str = "") -> Path:
                 for grp in opt.param_groups:
                     grp["lr"] = runtime.lr_at(step, cfg.lr, 0.1 * cfg.lr, cfg.warmup_steps, cfg.steps, cfg.schedule)
                 batch = {k: v.to(device) for k, v in train_batch(ds, items, weights, processor, cfg, step, rank).items()}
-                torch.manual_seed(cfg.seed + step)  # dropout, if the student has any
+                torch.manual_seed(runtime.step_seed(cfg.seed, step, rank))  # dropout, if any (lfm.py's rule)
                 opt.zero_grad(set_to_none=True)
                 loss = backward_step(net, batch, cfg.label_smoothing, amp, sync_last_only=world > 1)
                 gnorm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)

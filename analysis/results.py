@@ -224,6 +224,10 @@ def training(d: dict) -> str:
     ckpt = d["config"]["checkpoint"]
     if ckpt is None:
         return f"none (--policy {d['config']['eval'].get('policy', '?')})"
+    if ckpt.get("lerobot"):  # analysis/peer_eval.py: a LeRobot checkpoint and its train_config.json
+        peer, tc = ckpt["lerobot"], ckpt["lerobot"].get("train_config") or {}
+        return (f"lerobot-train {peer['version']}, {peer['policy']}, {tc.get('steps')} steps, "
+                f"batch {tc.get('batch_size')}, seed {tc.get('seed')}")
     tc = ckpt.get("train_config")
     if not tc:
         return f"not recorded in {ckpt.get('path')}"

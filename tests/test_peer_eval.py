@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from analysis import peer_eval
+from analysis import peer_eval, results
 from sim import results_format, tabletop
 
 STAND_IN = {
@@ -118,6 +118,7 @@ def test_results_record_the_lerobot_checkpoint_and_every_episode(peer, tmp_path)
     assert saved["config"]["checkpoint"]["n_action_steps"] == 4 and d["suites"]["tabletop_spatial"]["episodes"] == 2
     assert saved["config"]["command"].startswith("python -m analysis.peer_eval --ckpt")
     assert [r["steps"] for t in saved["suites"]["tabletop_spatial"]["tasks"] for r in t["results"]] == [3, 3]
+    assert results.training(saved) == "lerobot-train 0.0.1, echo, 10 steps, batch 8, seed None"
 
 
 def test_bad_peer_inputs_stop_with_one_line(peer, tmp_path):
