@@ -252,7 +252,9 @@ def test_readme_block_replaced_rest_unchanged(tree, capsys):
     md = results.main(["--results", str(tree / "results"), "--readme", str(readme)])
     text = readme.read_text()
     assert text.startswith(head + results.BEGIN + "\n") and text.endswith(results.END + tail)
-    assert "old numbers" not in text and "| CSD w/o LFM | libero | 30 [11, 60] |" in text
+    assert "old numbers" not in text  # one row per variant, its seeds pooled; the paper's LIBERO average beside it
+    assert row(text, "CSD w/o LFM") == ["CSD w/o LFM", "0", "30", "100", "0", "50", "45.0", "-", "45.0", "88.8"]
+    assert row(text, "LFM only")[1] == "not run" and row(text, "scripted expert (anchor)")[1] == "-"
     assert "| reduced_csd3000_lfm1000 |" in md and "| reduced_csd3000_lfm1000 |" not in text  # one suite only
     assert "1 more run: [results/RESULTS.md](results/RESULTS.md)" in text  # the README holds the paper's rows only
     assert "(results/success.png)" in text and "(success.png)" in md  # links relative to each file
@@ -371,10 +373,11 @@ def test_a_rows_training_seeds_and_longer_budgets_join_the_readme_table_after_it
     runs = results.load_sim(*(tree / "results" / f for f in results.SIM_FOLDERS))
     md = results.readme_md(runs, tree / "results", tree)
     labels = [line.split("|")[1].strip() for line in md.splitlines() if line.startswith("| ") and "---" not in line]
-    at = labels.index("CSD w/o LFM")
-    assert labels[at + 1:at + 3] == ["CSD w/o LFM, seed 1", "CSD w/o LFM, seed 2"]  # seeds in order, after their row
-    assert row(md, "CSD w/o LFM, seed 1")[4] == "100 [72, 100]" and "vanilla, --budget 3h" in labels
-    assert not any("vanilla_1h_s1" in l for l in labels)
+    csd = row(md, "CSD w/o LFM")  # the three seeds are one row: means per suite and average, interval over seeds
+    assert labels.count("CSD w/o LFM") == 1 and csd[1] == "0, 1, 2" and csd[8] == "45.0, 70.0, 45.0"
+    assert csd[4] == "33" and csd[6] == "53.3" and csd[7] == "[17.5, 89.2]"  # mean 53.3, t(2) 4.30 x 14.4 / sqrt 3
+    assert row(md, "vanilla, --budget 3h")[1:3] == ["0", "30"] and labels.index("vanilla, --budget 3h") > labels.index("CSD w/o LFM")
+    assert not any("vanilla_1h" in l for l in labels)
 
 
 def test_ablation_json_takes_the_training_seed_as_the_unit(tree):
