@@ -282,9 +282,8 @@ def seed_rows_md(runs: list[Run]) -> list[str]:
         if not found and k in HEADLINE:
             rows.append([label, "not run", *[""] * 8])
         for lay, g in found:
-            ds = [r.d for r in g.values()]
-            suite = lambda c: statistics.fmean(rates(d)[c][0] for d in ds) if all(c in rates(d) for d in ds) else None
-            avgs = [d["average"] for d in ds]
+            rs, avgs = [rates(r.d) for r in g.values()], [r.d["average"] for r in g.values()]
+            suite = lambda c: statistics.fmean(rt[c][0] for rt in rs) if all(c in rt for rt in rs) else None
             iv = seeds.interval(avgs)
             anchor = k in ("expert", "random")
             rows.append([label + ("" if lay == "libero" else f" (layouts {lay})"),
@@ -400,10 +399,10 @@ def row_seeds(runs: list[Run], row: str) -> list[tuple[int, Run]]:
     <row>_s<N>), sorted by seed; a file whose checkpoint trained with another seed than its stem says stops the run."""
     out = []
     for r in runs:
-        m = SEED_ROW.fullmatch(r.stem)
-        if r.d is None or r.path.parent.name != "sim" or not (r.stem == row or (m and m[1] == row)):
+        key = readme_key(r.stem)
+        if r.d is None or r.path.parent.name != "sim" or not key or key[0] != row:
             continue
-        seed, ckpt = int(m[2]) if m and m[1] == row else 0, r.d["config"]["checkpoint"]
+        seed, ckpt = key[1], r.d["config"]["checkpoint"]
         trained = ckpt["train_config"].get("seed") if ckpt else None
         if trained != seed:
             raise SystemExit(f"{r.path}: its stem names training seed {seed}, its checkpoint trained with {trained}")
