@@ -29,7 +29,9 @@ Writes:
                                       interval (PIL)
     results/ablation.json             Table 2's rows at the level of training seeds (ablation_summary): each row's
                                       seeds in results/sim/ (average, suites, commands), mean and 95 % t interval
-                                      over seeds, the paper's comparisons tested with the seed as the unit
+                                      over seeds, the paper's comparisons tested with the seed as the unit, and
+                                      the latent's own test (operator_summary: studies/operators/, one operator's
+                                      demonstrations against three, vanilla and LFM only, seeds as the unit)
     README.md                         the text between <!-- results:begin --> and <!-- results:end -->: the paper's
                                       rows (the anchors, Table 2's ablation, HEADLINE, and LONGER's budgets), one
                                       per variant with its seeds pooled (mean, t interval over seeds, each seed's
@@ -83,6 +85,11 @@ LONGER = {"vanilla_3h": "vanilla, --budget 3h", "lfm_only_3h_ema": "LFM only, --
 VARIANTS = {**HEADLINE, **{f"{k}_random": v for k, v in HEADLINE.items()}}  # and the same rows on layouts=random
 README_ROWS = {**HEADLINE, **LONGER}
 SEED_ROW = re.compile(r"(.+)_s(\d+)")  # <row>_s<N>: training seed N of a row (seed 0 keeps the plain stem)
+# The latent's own test (studies/operators/): vanilla and LFM only trained on one operator's and on all three
+# operators' demonstrations of the same layouts of one suite, op_<suite>_<1op|3op>_<vanilla|latent>_s<N>
+OPERATOR_RUN = re.compile(r"op_([a-z]+)_(1op|3op)_(vanilla|latent)_s(\d+)")
+OPERATOR_ARMS = {("1op", "vanilla"): "vanilla, one operator", ("3op", "vanilla"): "vanilla, three operators",
+                 ("1op", "latent"): "LFM only, one operator", ("3op", "latent"): "LFM only, three operators"}
 CLAIMS_FILE = Path(__file__).resolve().parents[1] / "results" / "claims.json"  # wherever the command runs from
 SIM_FOLDERS = ("sim", "studies", "superseded")  # under --results: the sim_eval.py files (results/README.md)
 COLUMNS = ("Spatial", "Object", "Goal", "Long")
@@ -464,7 +471,7 @@ def ablation_summary(runs: list[Run]) -> dict:
         comparisons.append(rec)
     return {"unit": "training seed (both stages' --seed); a sample is one seed's average over its 400 episodes",
             "seed_sd_pooled": sd, "alpha": seeds.ALPHA, "power": seeds.POWER, "rows": rows,
-            "comparisons": comparisons}
+            "comparisons": comparisons, "operator_test": operator_summary(runs)}
 
 
 def seeds_md(summary: dict) -> list[str]:
@@ -491,6 +498,72 @@ def seeds_md(summary: dict) -> list[str]:
             *table(["comparison", "seeds", "difference (points)", "Welch p", "exact permutation p",
                     "detectable at these seeds", "detectable at 3 + 3 seeds", "paper (LIBERO)",
                     "pooled episodes (secondary)"], tests)]
+
+
+def operator_summary(runs: list[Run]) -> dict | None:
+    """The latent's own test, which the paper argues (Sec. 3.2: the latent absorbs the demonstrators' differences)
+    and never runs: each arm's success per training seed, and with the seed as the unit what three operators cost
+    each variant (one operator minus three, per seed) and how much of vanilla's cost the latent removes. None
+    before any run; a second suite in the files stops the run (the arms must share the episodes)."""
+    cells, suites = {}, set()
+    for r in runs:
+        m = OPERATOR_RUN.fullmatch(r.stem)
+        if r.d is None or not m:
+            continue
+        suites.add(m[1])
+        cells.setdefault((m[2], m[3]), {})[int(m[4])] = (r.d["average"], r.path.as_posix())
+    if not cells:
+        return None
+    if len(suites) > 1:
+        raise SystemExit(f"results: operator-test runs on several suites ({', '.join(sorted(suites))}); one suite a test")
+    arms = {}
+    for key, label in OPERATOR_ARMS.items():
+        found = dict(sorted(cells.get(key, {}).items()))
+        vals = [v for v, _ in found.values()]
+        iv = seeds.interval(vals)
+        arms[f"{key[0]}_{key[1]}"] = {"label": label, "seeds": {s: {"success": v, "file": f} for s, (v, f) in found.items()},
+                                      "mean": statistics.fmean(vals) if vals else None, "ci95": list(iv[1:]) if iv else None}
+
+    def cost(variant: str) -> dict[int, float]:  # per seed: one operator's success minus three operators'
+        one, three = cells.get(("1op", variant), {}), cells.get(("3op", variant), {})
+        return {s: one[s][0] - three[s][0] for s in sorted(one.keys() & three.keys())}
+
+    costs = {v: cost(v) for v in ("vanilla", "latent")}
+    cv, cl = list(costs["vanilla"].values()), list(costs["latent"].values())
+    v3 = [v for v, _ in cells.get(("3op", "vanilla"), {}).values()]
+    l3 = [v for v, _ in cells.get(("3op", "latent"), {}).values()]
+    test = lambda a, b: {"points": 100 * (statistics.fmean(a) - statistics.fmean(b)) if a and b else None,
+                         "n": [len(a), len(b)], "welch_p": seeds.welch_p(a, b), "permutation_p": seeds.permutation_p(a, b)}
+    return {"suite": suites.pop(), "unit": "training seed; a sample is one seed's success over the suite's episodes",
+            "arms": arms,
+            "cost_of_three_operators": {v: {"per_seed": c, "mean_points": 100 * statistics.fmean(c.values()) if c else None}
+                                        for v, c in costs.items()},
+            "cost_removed_by_the_latent": test(cv, cl),  # vanilla's cost minus the latent's, seeds as samples
+            "latent_vs_vanilla_three_operators": test(l3, v3)}
+
+
+def operators_md(summary: dict | None) -> list[str]:
+    """RESULTS.md's table of the latent's own test (the figures of results/ablation.json's operator_test)."""
+    if not summary:
+        return ["Not run yet (results/studies/operators/, op_<suite>_<1op|3op>_<vanilla|latent>_s<N>).", ""]
+    pc = lambda v: "-" if v is None else f"{100 * v:.1f}"
+    pv = lambda v: "-" if v is None else f"{v:.2g}"
+    rows = [[a["label"], ", ".join(map(str, a["seeds"])) or "not run",
+             ", ".join(pc(x["success"]) for x in a["seeds"].values()) or "-", pc(a["mean"]),
+             f"[{pc(a['ci95'][0])}, {pc(a['ci95'][1])}]" if a["ci95"] else "-"] for a in summary["arms"].values()]
+    pt = lambda v: "-" if v is None else f"{v:+.1f}"
+    cost, removed, vs = (summary["cost_of_three_operators"], summary["cost_removed_by_the_latent"],
+                         summary["latent_vs_vanilla_three_operators"])
+    return [f"Suite {summary['suite']}: one operator's demonstrations against all three operators' on the same layouts. "
+            "The paper's argument predicts that three operators cost vanilla success and that the latent removes much "
+            "of that cost. Tests take the training seed as the unit.", "",
+            *table(["arm", "training seeds", "success % per seed", "mean %", "95 % interval over seeds"], rows),
+            f"What three operators cost (one operator minus three, mean over the seeds with both): vanilla "
+            f"{pt(cost['vanilla']['mean_points'])} points ({len(cost['vanilla']['per_seed'])} seeds), LFM only "
+            f"{pt(cost['latent']['mean_points'])} ({len(cost['latent']['per_seed'])} seeds). The latent removes "
+            f"{pt(removed['points'])} points of it (Welch p {pv(removed['welch_p'])}, exact permutation p "
+            f"{pv(removed['permutation_p'])}); on three operators LFM only against vanilla {pt(vs['points'])} points "
+            f"(Welch p {pv(vs['welch_p'])}, permutation p {pv(vs['permutation_p'])}).", ""]
 
 
 def load_claims(path: Path) -> list[claims.Claim]:
@@ -642,6 +715,7 @@ def render(runs, csd, latent, results_dir: Path, base: Path, claim_list=(), summ
         "object's center (files written since it was recorded).", "", *grasp_md(runs),
         "### Paper, LIBERO — a different benchmark (Tables 1 and 2)", "", *paper_md(),
         "### The ablation at the level of training seeds", "", *seeds_md(summary),
+        "### The latent's own test: one operator against three", "", *operators_md(summary.get("operator_test")),
         "### Claims, embedded suite against the paper", "", *claims_md(runs, claim_list),
         "### CSD diagnostics (App. B) beside the paper's", "", *csd_md(csd, link),
         "### Latent analysis (not in the paper)", "", *latent_md(latent, link),

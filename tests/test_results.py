@@ -405,3 +405,26 @@ def test_ablation_json_takes_the_training_seed_as_the_unit(tree):
     write(tree / "results/sim/xsvla_s1.json", sim_json(ALL, xs))  # seed 0's checkpoint under seed 1's name
     with pytest.raises(SystemExit, match="training seed 1, its checkpoint trained with 0"):
         results.main(["--results", str(tree / "results"), "--readme", ""])
+
+
+def test_operator_test_costs_and_what_the_latent_removes_per_seed(tree):
+    assert "Not run yet" in results.operators_md(None)[0]
+    goal = lambda k: sim_json({"tabletop_goal": k}, {**TRAIN, "init": "none"})
+    # successes of 10 per arm and seed: vanilla loses 6 and 4 to three operators, the latent 1 and 2
+    for seed, (v1, v3, l1, l3) in enumerate([(9, 3, 8, 7), (8, 4, 6, 4)]):
+        for arm, k in (("1op_vanilla", v1), ("3op_vanilla", v3), ("1op_latent", l1), ("3op_latent", l3)):
+            write(tree / f"results/studies/operators/op_goal_{arm}_s{seed}.json", goal(k))
+    results.main(["--results", str(tree / "results"), "--readme", ""])
+    op = json.loads((tree / "results/ablation.json").read_text())["operator_test"]
+    assert op["suite"] == "goal" and list(op["arms"]["3op_latent"]["seeds"]) == ["0", "1"]
+    assert op["arms"]["1op_vanilla"]["mean"] == pytest.approx(0.85)
+    cost = op["cost_of_three_operators"]
+    assert cost["vanilla"]["mean_points"] == pytest.approx(50.0) and cost["latent"]["mean_points"] == pytest.approx(15.0)
+    assert op["cost_removed_by_the_latent"]["points"] == pytest.approx(35.0)
+    assert op["cost_removed_by_the_latent"]["permutation_p"] == pytest.approx(1 / 3)  # 2 + 2 seeds: the floor
+    assert op["latent_vs_vanilla_three_operators"]["points"] == pytest.approx(20.0)
+    md = (tree / "results/RESULTS.md").read_text()
+    assert "| LFM only, three operators | 0, 1 | 70.0, 40.0 | 55.0 |" in md and "removes +35.0 points" in md
+    write(tree / "results/studies/operators/op_spatial_1op_vanilla_s0.json", goal(5))  # a second suite
+    with pytest.raises(SystemExit, match="several suites"):
+        results.main(["--results", str(tree / "results"), "--readme", ""])
