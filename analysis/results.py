@@ -542,6 +542,11 @@ def operator_summary(runs: list[Run]) -> dict | None:
             "latent_vs_vanilla_three_operators": test(l3, v3)}
 
 
+def n_seeds(per_seed) -> str:
+    """'1 seed', '3 seeds': the count of training seeds a mean rests on."""
+    return f"{len(per_seed)} seed" + ("" if len(per_seed) == 1 else "s")
+
+
 def operators_md(summary: dict | None) -> list[str]:
     """RESULTS.md's table of the latent's own test (the figures of results/ablation.json's operator_test)."""
     if not summary:
@@ -559,8 +564,8 @@ def operators_md(summary: dict | None) -> list[str]:
             "of that cost. Tests take the training seed as the unit.", "",
             *table(["arm", "training seeds", "success % per seed", "mean %", "95 % interval over seeds"], rows),
             f"What three operators cost (one operator minus three, mean over the seeds with both): vanilla "
-            f"{pt(cost['vanilla']['mean_points'])} points ({len(cost['vanilla']['per_seed'])} seeds), LFM only "
-            f"{pt(cost['latent']['mean_points'])} ({len(cost['latent']['per_seed'])} seeds). The latent removes "
+            f"{pt(cost['vanilla']['mean_points'])} points ({n_seeds(cost['vanilla']['per_seed'])}), LFM only "
+            f"{pt(cost['latent']['mean_points'])} ({n_seeds(cost['latent']['per_seed'])}). The latent removes "
             f"{pt(removed['points'])} points of it (Welch p {pv(removed['welch_p'])}, exact permutation p "
             f"{pv(removed['permutation_p'])}); on three operators LFM only against vanilla {pt(vs['points'])} points "
             f"(Welch p {pv(vs['welch_p'])}, permutation p {pv(vs['permutation_p'])}).", ""]
