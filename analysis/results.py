@@ -80,7 +80,8 @@ HEADLINE = {  # file stem -> row label: the anchors, then the paper's ablation o
     "expert": "scripted expert (anchor)", "random": "random policy (anchor)",
     "vanilla": "vanilla: no CSD, w/o LFM", "lfm_only": "LFM only", "image_only": "image-only pretraining + LFM",
     "csd_only": "CSD w/o LFM", "xsvla": "XS-VLA: CSD + LFM"}
-LONGER = {"vanilla_3h": "vanilla, --budget 3h", "lfm_only_3h_ema": "LFM only, --budget 3h"}  # the README's rows
+LONGER = {"vanilla_3h": "vanilla, --budget 3h", "lfm_only_3h_ema": "LFM only, --budget 3h",
+          "xsvla_3h": "XS-VLA, --budget 3h"}  # the README's rows
 # beyond the default budget: the best run of a row where a longer budget beat the default one
 VARIANTS = {**HEADLINE, **{f"{k}_random": v for k, v in HEADLINE.items()}}  # and the same rows on layouts=random
 README_ROWS = {**HEADLINE, **LONGER}
